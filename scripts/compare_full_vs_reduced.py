@@ -1,26 +1,27 @@
 #!/usr/bin/env python
-"""Full space vs reduced space on the shear cube (Paper I) and a coarse LV contraction state (Paper II).
+"""Full space vs the reduced space (L-BFGS and Gauss-Newton) on the shear cube (Paper I) and an LV state.
 
 Every (case, path) runs in its own subprocess (``--worker``); the parent reads the child's peak resident
 memory and CPU time from ``os.wait4`` (the rusage of exactly that child) and the child's own timings and
-counters from a JSON file.  Both paths of a case start from the same point:
+counters from a JSON file.  All paths of a case start from the same point:
 
 * ``shear-homogeneous``: homogeneous cube, G = 40 (thesis), ho2009 start, Dokos data;
-* ``shear-fe-n<N>`` (or ``shear-fe-n<N>-g<G>``): Taylor-Hood N x N x N cube, quadrature degree 2 in *both*
-  paths (keeps the full-space NLP small; the reduced path's FEShearModel uses the same rule), G =
-  ``--gauss-fe`` (default 10) or the ``-g<G>`` suffix Gauss points per mode;
+* ``shear-fe-n<N>`` (or ``shear-fe-n<N>-g<G>``): Taylor-Hood N x N x N cube, quadrature degree 2 in every
+  path (keeps the full-space NLP small), G = ``--gauss-fe`` (default 10) or the ``-g<G>`` suffix Gauss
+  points per mode;
 * ``lv-coarse``: one contraction state of the coarse prolate-ellipsoid LV (86 gamma unknowns), synthetic data.
 
-Full space: :func:`cardiac_nlp.nlp.shear_fullspace.fit_full_space` / :func:`~cardiac_nlp.nlp.lv_fullspace.
-solve_lv_full_space` (exact Hessian, MUMPS pivot order 0, no permuting scaling).  Reduced space: the issue-3
-driver :func:`cardiac_nlp.nlp.ipopt_reduced.minimize_ipopt` (L-BFGS, log-scaled parameters) when it
-exists, else :func:`cardiac_nlp.nlp.shear_fullspace.fit_reduced_space`; for the LV
-:func:`~cardiac_nlp.nlp.lv_fullspace.solve_lv_reduced` (L-BFGS, adjoint gradient).
+Paths: ``full`` -- :func:`cardiac_nlp.experiments.shear.fit.fit` with ``space="full"`` /
+:func:`cardiac_nlp.experiments.lv.contraction.fit_contraction` (exact Hessian, MUMPS pivot order 0, no
+permuting scaling); ``reduced-lbfgs`` and ``reduced-gn`` -- the reduced driver
+:func:`cardiac_nlp.nlp.minimize.minimize_ipopt` with IPOPT's L-BFGS or the misfit's Gauss-Newton matrix
+(log-scaled parameters).  The comparison always includes both reduced Hessians: Gauss-Newton is the best
+reduced method on the shear fits.
 
-Output: a table on stdout and, with ``--json PATH``, ``{"cases": [{"case", "full", "reduced",
-"ratio_reduced_over_full"}]}`` (rewritten after every case).  Children run single-threaded
-(``OMP_NUM_THREADS=1`` etc., ``--threads``): on the shared 2-core machine the OpenMP point kernels were
-8x slower with the default thread count.
+Output: a table on stdout and, with ``--json PATH``, ``{"cases": [{"case", "full", "reduced-lbfgs",
+"reduced-gn", "ratio_over_full": {path: {...}}}]}`` (rewritten after every case).  Children run
+single-threaded (``OMP_NUM_THREADS=1`` etc., ``--threads``): on the shared 2-core machine the OpenMP point
+kernels were 8x slower with the default thread count.
 
     PYTHONPATH=. python scripts/compare_full_vs_reduced.py --json /tmp/full_compare.json
     PYTHONPATH=. python scripts/compare_full_vs_reduced.py --cases shear-homogeneous,shear-fe-n1 --gauss-fe 4
@@ -37,13 +38,15 @@ import time
 from pathlib import Path
 
 DEFAULT_CASES = ("shear-homogeneous", "shear-fe-n1", "shear-fe-n2", "shear-fe-n3-g3", "lv-coarse")
+PATHS = ("full", "reduced-lbfgs", "reduced-gn")
 KEYS = ("params", "objective", "iterations", "wall_s", "peak_mem_mb", "n_variables", "n_constraints",
         "function_evaluations", "gradient_evaluations", "linear_solves", "build_s")
 
 
 # ------------------------------------------------------------------------------------------------ worker
 def _shear_problem(case: str, args):
-    from cardiac_nlp.experiments.shear_data import load_builtin_dokos
+    from cardiac_nlp.experiments.shear.data import load_builtin_dokos
+    from cardiac_nlp.experiments.shear.problem import ShearFitProblem
 
     data = load_builtin_dokos()
     if case == "shear-homogeneous":
@@ -56,97 +59,59 @@ def _shear_problem(case: str, args):
             G = int(g)
         n = int(tail)
     opts = {"quadrature_degree": args.quadrature_degree} if kind == "fe" else {}
-    try:
-        from cardiac_nlp.experiments.shear_fit import ShearFitProblem
-
-        lower = 0.01 if kind == "fe" else 1e-4
-        return ShearFitProblem(data, kind, n, args.law, gauss=G, lower=lower, upper=args.upper,
-                               model_options=opts), G
-    except ImportError:  # pragma: no cover - issue-3 module missing
-        from cardiac_nlp.experiments.shear import FEShearModel, HomogeneousShearModel
-        from cardiac_nlp.nlp.shear_fullspace import make_fit_spec
-
-        model = HomogeneousShearModel(args.law) if kind == "homogeneous" else FEShearModel(n, args.law, **opts)
-        return make_fit_spec(model, data, gauss_points=G, upper=args.upper), G
+    lower = 0.01 if kind == "fe" else 1e-4
+    return ShearFitProblem(data, kind, n, args.law, gauss=G, lower=lower, upper=args.upper,
+                           model_options=opts), G
 
 
-def _start(law: str):
-    from cardiac_nlp.experiments.parameter_sets import get_parameter_set
-
-    return get_parameter_set("ho2009", law)
+def _row(r, setup_s: float, **extra) -> dict:
+    """The comparison's columns from a FitResult."""
+    c = r.counts
+    return {"params": r.params, "objective": r.objective, "iterations": r.iterations, "wall_s": r.wall_s,
+            "n_variables": c.get("n_variables"), "n_constraints": c.get("n_constraints"),
+            "function_evaluations": r.evaluations, "gradient_evaluations": r.gradient_evaluations,
+            "linear_solves": c.get("linear_solves"), "build_s": c.get("build_s", 0.0),
+            "solve_s": c.get("solve_s", r.wall_s), "setup_s": setup_s, "status": r.status, "status_msg": r.message,
+            "optimizer": r.optimizer, **extra}
 
 
 def run_worker(case: str, path: str, args) -> dict:
+    """One (case, path): path is ``full``, ``reduced-lbfgs`` or ``reduced-gn``."""
     t_start = time.perf_counter()
-    if case == "lv-coarse":
-        from cardiac_nlp.nlp import lv_fullspace as lv
-
-        problem = lv.make_lv_problem()
-        setup_s = time.perf_counter() - t_start
-        opts = {"tol": args.tol, "max_iter": args.max_iter}
-        if args.max_wall:
-            opts["max_wall_time"] = float(args.max_wall)
-        if path == "full":
-            r = lv.solve_lv_full_space(problem, args.gamma0, opts)
-            extra = {"state_residual": lv.lv_state_residual(problem, r)}
-        else:
-            r = lv.solve_lv_reduced(problem, args.gamma0, opts)
-            extra = {}
-        return {"params": {"gamma": r.gamma.tolist()}, "objective": r.objective, "iterations": r.iterations,
-                "wall_s": r.wall_s, "n_variables": r.n_variables, "n_constraints": r.n_constraints,
-                "function_evaluations": r.evaluations, "gradient_evaluations": r.gradient_evaluations,
-                "linear_solves": r.linear_solves, "build_s": r.build_s, "solve_s": r.solve_s,
-                "setup_s": setup_s, "status": r.ipopt_status, "status_msg": r.status_msg,
-                "objective_parts": r.parts, **extra}
-
-    from cardiac_nlp.nlp import shear_fullspace as sfs
-
-    problem, G = _shear_problem(case, args)
-    x0 = _start(args.law)
-    setup_s = time.perf_counter() - t_start
-    names = list(x0)
-    m0 = [x0[k] for k in names]
-    if path == "full":
-        opts = {"tol": args.tol, "max_iter": args.max_iter}
-        if args.max_wall:
-            opts["max_wall_time"] = float(args.max_wall)
-        r = sfs.fit_full_space(problem, m0, opts)
-        extra = {}
-        if r.nlp is not None and r.nlp.spec.is_fe:
-            extra["state_residual"] = max(sfs.state_residuals(r.nlp).values())
-        out = {"params": r.params, "objective": r.objective, "I_mN": r.I_mN, "iterations": r.iterations,
-               "wall_s": r.wall_s, "n_variables": r.n_variables, "n_constraints": r.n_constraints,
-               "function_evaluations": r.evaluations, "gradient_evaluations": r.gradient_evaluations,
-               "linear_solves": r.linear_solves, "build_s": r.build_s, "solve_s": r.solve_s,
-               "setup_s": setup_s, "status": r.ipopt_status, "status_msg": r.status_msg,
-               "pyomo_build_s": r.counts.get("pyomo_build_s"), "bridge_build_s": r.counts.get("bridge_build_s"),
-               "forward_init_s": r.counts.get("forward_init_s"), "gauss_points": G, **extra}
-        return out
     opts = {"tol": args.tol, "max_iter": args.max_iter}
     if args.max_wall:
         opts["max_wall_time"] = float(args.max_wall)
-    model = getattr(problem, "model", None)
-    before = dict(getattr(model, "stats", {}) or {})
-    try:
-        from cardiac_nlp.nlp.ipopt_reduced import minimize_ipopt
+    hessian = {"full": None, "reduced-lbfgs": "limited-memory", "reduced-gn": "gauss-newton"}[path]
+    if case == "lv-coarse":
+        from cardiac_nlp.experiments.lv import contraction_fit as lv
+        from cardiac_nlp.experiments.lv.contraction import make_lv_problem
 
-        r = minimize_ipopt(problem, m0, hessian=args.reduced_hessian, options=opts)
-        driver = "ipopt_reduced.minimize_ipopt"
-        status, msg = r.ipopt_status, r.status_message
-        objective = r.I_mN ** 2
-    except ImportError:  # pragma: no cover - issue-3 module missing
-        r = sfs.fit_reduced_space(problem, m0, {**opts, "hessian": args.reduced_hessian})
-        driver = "shear_fullspace.fit_reduced_space"
-        status, msg, objective = r.ipopt_status, r.status_msg, r.objective
-    after = dict(getattr(model, "stats", {}) or {})
-    delta = {k: after.get(k, 0) - before.get(k, 0) for k in after}
-    linear = int(delta.get("newton_iterations", 0) + delta.get("adjoint_solves", 0))
-    return {"params": dict(r.params), "objective": objective, "I_mN": r.I_mN, "iterations": r.iterations,
-            "wall_s": r.wall_s, "n_variables": len(r.params), "n_constraints": 0,
-            "function_evaluations": r.evaluations, "gradient_evaluations": r.gradient_evaluations,
-            "linear_solves": linear, "build_s": 0.0, "solve_s": r.wall_s, "setup_s": setup_s,
-            "status": status, "status_msg": msg, "driver": driver, "hessian": args.reduced_hessian,
-            "model_stats": delta, "gauss_points": G}
+        problem = make_lv_problem()
+        setup_s = time.perf_counter() - t_start
+        if path == "reduced-gn":
+            return {"error": "the contraction functional gives no Gauss-Newton matrix yet"}
+        r = lv.fit_contraction(problem, args.gamma0, space="full" if path == "full" else "reduced",
+                               hessian=hessian, options=opts)
+        return _row(r, setup_s, state_residual=lv.lv_state_residual(problem, r),
+                    objective_parts=r.report["parts"])
+
+    from cardiac_nlp.experiments.parameter_sets import get_parameter_set
+    from cardiac_nlp.experiments.shear import fit as sf
+    from cardiac_nlp.experiments.shear import fullspace as sfs
+
+    problem, G = _shear_problem(case, args)
+    m0 = get_parameter_set("ho2009", args.law)
+    setup_s = time.perf_counter() - t_start
+    if path == "full":
+        r = sf.fit(problem, m0, space="full", options=opts)
+        extra = {}
+        if r.nlp.states:
+            extra["state_residual"] = max(sfs.state_residuals(r.nlp).values())
+        return _row(r, setup_s, I_mN=sf.misfit_mN(r), gauss_points=G,
+                    pyomo_build_s=r.counts.get("pyomo_build_s"), bridge_build_s=r.counts.get("bridge_build_s"),
+                    forward_init_s=r.counts.get("forward_init_s"), **extra)
+    r = sf.fit(problem, m0, hessian=hessian, options=opts)
+    return _row(r, setup_s, I_mN=sf.misfit_mN(r), gauss_points=G, hessian=hessian, model_stats=r.counts["model"])
 
 
 # ------------------------------------------------------------------------------------------------ parent
@@ -207,18 +172,18 @@ def _fmt(v, spec=".3g"):
 def print_table(cases: list[dict]) -> None:
     cols = ("path", "status", "objective", "iter", "f-evals", "lin.solves", "n_var", "n_con", "build_s",
             "wall_s", "cpu_s", "peak_MB")
-    print(f"{'case':18s} " + " ".join(f"{c:>10s}" for c in cols))
+    print(f"{'case':18s} " + " ".join(f"{c:>13s}" for c in cols))
     for c in cases:
-        for path in ("full", "reduced"):
-            r = c[path]
+        for path in PATHS:
+            r = c.get(path) or {}
             vals = (path, r.get("status"), r.get("objective"), r.get("iterations"), r.get("function_evaluations"),
                     r.get("linear_solves"), r.get("n_variables"), r.get("n_constraints"), r.get("build_s"),
                     r.get("wall_s"), r.get("cpu_s"), r.get("peak_mem_mb"))
-            print(f"{c['case']:18s} " + " ".join(f"{_fmt(v):>10s}" for v in vals))
-        q = c["ratio_reduced_over_full"]
-        print(f"{'':18s}   reduced/full: wall {_fmt(q.get('wall_s'))}, cpu {_fmt(q.get('cpu_s'))}, "
-              f"memory {_fmt(q.get('peak_mem_mb'))}, objective {_fmt(q.get('objective'), '.10g')}, "
-              f"max |param rel diff| {_fmt(agreement(c['full'], c['reduced'])['params_max_rel_diff'])}")
+            print(f"{c['case']:18s} " + " ".join(f"{_fmt(v):>13s}" for v in vals))
+        for path, q in c["ratio_over_full"].items():
+            print(f"{'':18s}   {path}/full: wall {_fmt(q.get('wall_s'))}, cpu {_fmt(q.get('cpu_s'))}, "
+                  f"memory {_fmt(q.get('peak_mem_mb'))}, objective {_fmt(q.get('objective'), '.10g')}, "
+                  f"max |param rel diff| {_fmt(agreement(c['full'], c[path])['params_max_rel_diff'])}")
 
 
 def agreement(full: dict, reduced: dict) -> dict:
@@ -250,10 +215,9 @@ def main(argv=None) -> int:
     ap.add_argument("--tol", type=float, default=1e-8)
     ap.add_argument("--max-iter", type=int, default=1000)
     ap.add_argument("--max-wall", type=float, default=0.0, help="IPOPT max_wall_time per path (0: none)")
-    ap.add_argument("--reduced-hessian", default="limited-memory", choices=("limited-memory", "gauss-newton"))
     ap.add_argument("--gamma0", type=float, default=0.02, help="LV start: constant gamma")
     ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--paths", default="full,reduced")
+    ap.add_argument("--paths", default=",".join(PATHS), help=f"comma list of {', '.join(PATHS)}")
     ap.add_argument("--worker", nargs=2, metavar=("CASE", "PATH"), help=argparse.SUPPRESS)
     ap.add_argument("--out", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -272,12 +236,12 @@ def main(argv=None) -> int:
     worker_args = ["--gauss-fe", str(args.gauss_fe), "--gauss-hom", str(args.gauss_hom), "--quadrature-degree",
                    str(args.quadrature_degree), "--law", args.law, "--upper", str(args.upper), "--tol",
                    str(args.tol), "--max-iter", str(args.max_iter), "--max-wall", str(args.max_wall),
-                   "--reduced-hessian", args.reduced_hessian, "--gamma0", str(args.gamma0)]
+                   "--gamma0", str(args.gamma0)]
     cases = []
     paths = [p for p in args.paths.split(",") if p]
     for case in [c.strip() for c in args.cases.split(",") if c.strip()]:
         entry = {"case": case}
-        for path in ("full", "reduced"):
+        for path in PATHS:
             if path in paths:
                 print(f"[{time.strftime('%H:%M:%S')}] {case} / {path} ...", flush=True)
                 entry[path] = run_child(case, path, args, worker_args)
@@ -285,9 +249,10 @@ def main(argv=None) -> int:
                     print(f"    error: {entry[path]['error'][:500]}", flush=True)
             else:
                 entry[path] = {k: None for k in KEYS}
-        entry["ratio_reduced_over_full"] = {
-            k: _ratio(entry["reduced"].get(k), entry["full"].get(k))
-            for k in ("wall_s", "peak_mem_mb", "cpu_s", "iterations", "objective")}
+        entry["ratio_over_full"] = {
+            path: {k: _ratio(entry[path].get(k), entry["full"].get(k))
+                   for k in ("wall_s", "peak_mem_mb", "cpu_s", "iterations", "objective")}
+            for path in PATHS if path != "full"}
         cases.append(entry)
         if args.json:
             Path(args.json).write_text(json.dumps({"cases": cases}, indent=1, default=float))

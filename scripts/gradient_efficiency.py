@@ -43,7 +43,7 @@ def _best(f, repeat=3):
 
 def single_state(n: int, gamma: float, repeat: int) -> dict:
     from cardiac_nlp.experiments.parameter_sets import get_parameter_set
-    from cardiac_nlp.experiments.shear import make_shear_model, parse_mode
+    from cardiac_nlp.experiments.shear.model import make_shear_model, parse_mode
     from cardiac_nlp.mechanics.adjoint import adjoint_solve
     from cardiac_nlp.mechanics.linear_solver import factorize
     from cardiac_nlp.mechanics.newton import newton_solve
@@ -103,9 +103,9 @@ def full_objective(n: int, G: int, max_shear: float = 0.5) -> dict:
     """Forward of all G states of one mode (continuation from zero shear, as in a fit) and the extra time of
     the Jacobian, measured inside ``FEShearModel.forces`` (timers around the adjoint solves, lam^T dR/dm and
     the force partials), so that load fluctuations between two separate runs do not enter the ratio."""
-    import cardiac_nlp.experiments.shear as shear_mod
+    import cardiac_nlp.experiments.shear.model as shear_mod
     from cardiac_nlp.experiments.parameter_sets import get_parameter_set
-    from cardiac_nlp.experiments.shear import make_shear_model
+    from cardiac_nlp.experiments.shear.model import make_shear_model
 
     ho = get_parameter_set("ho2009")
     m = np.array(list(ho.values()))
@@ -198,7 +198,7 @@ def main(argv=None) -> int:
     ap.add_argument("--json", default=None)
     ap.add_argument("--png", default=None)
     args = ap.parse_args(argv)
-    from cardiac_nlp.experiments.shear_fit import limit_threads
+    from cardiac_nlp.runtime.threads import limit_threads
     limit_threads(args.threads)
     rows = []
     print(f"{'N':>3} {'dofs':>7} {'newton_s':>9} {'fact_s':>8} {'grad_s':>8} {'ratio':>6} {'fd_s':>8} {'FD/adj':>7} "

@@ -24,10 +24,16 @@ import sys
 import time
 from pathlib import Path
 
-from cardiac_nlp.experiments import shear_fit as sf
 from cardiac_nlp.experiments.parameter_sets import PARAMETER_SETS, get_parameter_set
-from cardiac_nlp.experiments.shear_data import load_builtin_dokos
+from cardiac_nlp.experiments.shear import figures
+from cardiac_nlp.experiments.shear import fit as sf
+from cardiac_nlp.experiments.shear.data import load_builtin_dokos
+from cardiac_nlp.experiments.shear.identifiability import identifiability
+from cardiac_nlp.experiments.shear.problem import ShearFitProblem
+from cardiac_nlp.nlp.result import FitResult, jsonable
+from cardiac_nlp.reports.tables import write_csv
 from cardiac_nlp.runtime.checkpoint import Checkpoint, atomic_write_json
+from cardiac_nlp.runtime.threads import limit_threads
 
 log = logging.getLogger("shear_dokos_study")
 
@@ -36,14 +42,14 @@ def _levels(max_n: int) -> list:
     return ["homogeneous"] + [n for n in (1, 2, 4, 6, 8) if n <= max_n]
 
 
-def _level_problem(base: sf.ShearFitProblem, level) -> sf.ShearFitProblem:
+def _level_problem(base: ShearFitProblem, level) -> ShearFitProblem:
     return base.with_model("homogeneous") if level == "homogeneous" else base.with_model("fe", int(level))
 
 
-def _row(name, res: sf.FitResult, dofs=0) -> dict:
-    return {"level": name, "dofs": dofs, "I_mN": res.I_mN, "evaluations": res.evaluations,
+def _row(name, res: FitResult, dofs=0) -> dict:
+    return {"level": name, "dofs": dofs, "I_mN": sf.misfit_mN(res), "evaluations": res.evaluations,
             "gradient_evaluations": res.gradient_evaluations, "iterations": res.iterations,
-            "ipopt_status": res.ipopt_status, "wall_s": round(res.wall_s, 2), **res.params}
+            "ipopt_status": res.status, "wall_s": round(res.wall_s, 2), **res.params}
 
 
 def main(argv=None) -> int:
@@ -69,7 +75,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", stream=sys.stderr)
     logging.getLogger("cyipopt").setLevel(logging.WARNING)
-    sf.limit_threads(1)
+    limit_threads(1)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     config = {"gauss": args.gauss, "law": args.law, "hessian": args.hessian, "optimizer": args.optimizer,
@@ -79,7 +85,7 @@ def main(argv=None) -> int:
     study = json.loads(study_path.read_text()) if study_path.exists() else {}
     study["settings"] = {**config, "max_n": args.max_n, "starts": args.starts, "ms_n": args.ms_n}
     data = load_builtin_dokos()
-    base = sf.ShearFitProblem(data, "homogeneous", law=args.law, gauss=args.gauss,
+    base = ShearFitProblem(data, "homogeneous", law=args.law, gauss=args.gauss,
                               model_options={"force": args.force} if args.force != "reaction" else None)
     study["eps_rel"] = {G: data.relative_gauss_error(G) for G in (5, 9, 20, 40)}
     fit_opts = {"optimizer": args.optimizer}
@@ -89,32 +95,32 @@ def main(argv=None) -> int:
     ho = get_parameter_set("ho2009", args.law)
 
     def save():
-        atomic_write_json(study_path, sf._jsonable(study))
+        atomic_write_json(study_path, jsonable(study))
 
     if "continuation" in stages:
         t0 = time.time()
         rows = []
 
         def on_level(name, res):
-            log.info("level %s: I = %.5f mN, %d ev, %d grad ev, status %s, %.0f s", name, res.I_mN,
-                     res.evaluations, res.gradient_evaluations, res.ipopt_status, res.wall_s)
-            rows.append(_row(name, res, res.extra.get("dofs", 0)))
+            log.info("level %s: I = %.5f mN, %d ev, %d grad ev, status %s, %.0f s", name, sf.misfit_mN(res),
+                     res.evaluations, res.gradient_evaluations, res.status, res.wall_s)
+            rows.append(_row(name, res, res.counts.get("dofs", 0)))
             study["continuation"] = rows
             save()
 
         levels = (["homogeneous"] + [int(v) for v in args.levels.split(",") if v.strip()] if args.levels
                   else _levels(args.max_n))
         runs = sf.mesh_continuation(base, ho, levels, fit_options=fit_opts, checkpoint=ckpt, on_level=on_level)
-        sf.write_csv(out / "continuation.csv", rows)
+        write_csv(out / "continuation.csv", rows)
         for name, res in runs:
             pb = _level_problem(base, "homogeneous" if name == "homogeneous" else int(name[1:]))
             m = pb.param_vector(res.params)
-            srows = sf.stress_strain_rows(pb, m)
-            sf.write_csv(out / f"fit_{name}.csv", srows)
-            sf.plot_stress_strain(srows, out / f"fit_{name}.png",
-                                  title=f"Dokos data, {pb.label}: I = {res.I_mN:.4g} mN")
-            ident = sf.identifiability(pb, m)
-            sf.plot_correlation(ident, out / f"correlation_{name}.png", title=f"correlation, {pb.label}")
+            srows = figures.stress_strain_rows(pb, m)
+            write_csv(out / f"fit_{name}.csv", srows)
+            figures.plot_stress_strain(srows, out / f"fit_{name}.png",
+                                  title=f"Dokos data, {pb.label}: I = {sf.misfit_mN(res):.4g} mN")
+            ident = identifiability(pb, m)
+            figures.plot_correlation(ident, out / f"correlation_{name}.png", title=f"correlation, {pb.label}")
             study.setdefault("identifiability", {})[name] = ident
         study["continuation_wall_s"] = time.time() - t0
         save()
@@ -125,12 +131,12 @@ def main(argv=None) -> int:
         for lv in [int(v) for v in args.direct.split(",") if v.strip()]:
             uid = f"direct-N{lv}"
             if uid in ckpt:
-                res = sf.FitResult.from_dict(ckpt.load(uid))
+                res = FitResult.from_dict(ckpt.load(uid))
             else:
                 pb = base.with_model("fe", lv)
                 res = sf.fit(pb, pb.clip(pb.param_vector(ho)), **fit_opts)
                 ckpt.save(uid, res.to_dict())
-            log.info("direct N%d from ho2009: I = %.5f mN, %d ev", lv, res.I_mN, res.evaluations)
+            log.info("direct N%d from ho2009: I = %.5f mN, %d ev", lv, sf.misfit_mN(res), res.evaluations)
             if f"N{lv}" not in done:
                 study["direct"].append(_row(f"N{lv}", res))
             save()
@@ -154,7 +160,7 @@ def main(argv=None) -> int:
                 summ["relative_difference"] = (summ["best_I_mN"] - ref) / ref
             summ["runs"] = ms.runs
             study["multistart"][label] = summ
-            sf.plot_multistart(ms.minima.tolist(), out / f"multistart_{label}.png", reference=ref,
+            figures.plot_multistart(ms.minima.tolist(), out / f"multistart_{label}.png", reference=ref,
                                title=f"Dokos data, {pb.label}: {args.starts} starts (seed {args.seed})")
             log.info("multistart %s: best %.5f mN (continuation %s), %d/%d converged, %.0f s", label,
                      summ["best_I_mN"], ref, summ["converged"], summ["starts"], summ["wall_s"])
@@ -185,7 +191,7 @@ def main(argv=None) -> int:
     brief = {k: v for k, v in study.items() if k not in ("identifiability", "multistart")}
     brief["multistart"] = {k: {kk: vv for kk, vv in v.items() if kk not in ("runs", "minima_sorted")}
                            for k, v in study.get("multistart", {}).items()}
-    print(json.dumps(sf._jsonable(brief), indent=1))
+    print(json.dumps(jsonable(brief), indent=1))
     return 0
 
 

@@ -16,9 +16,11 @@ import json
 import sys
 import time
 
-from cardiac_nlp.experiments import shear_fit as sf
 from cardiac_nlp.experiments.parameter_sets import get_parameter_set
-from cardiac_nlp.experiments.shear_data import load_builtin_dokos
+from cardiac_nlp.experiments.shear import fit as sf
+from cardiac_nlp.experiments.shear.data import load_builtin_dokos
+from cardiac_nlp.experiments.shear.problem import ShearFitProblem
+from cardiac_nlp.runtime.threads import limit_threads
 
 CONFIGS = [("ipopt", "gauss-newton", "log"), ("ipopt", "gauss-newton", "ref"), ("ipopt", "gauss-newton", "none"),
            ("ipopt", "limited-memory", "log"), ("ipopt", "limited-memory", "ref"),
@@ -37,8 +39,8 @@ def run(pb, starts, configs, label):
             try:
                 r = sf.fit(pb, s, **kw)
                 row = {"model": label, "start": k, "optimizer": opt, "hessian": hess, "scaling": sc,
-                       "I_mN": r.I_mN, "evaluations": r.evaluations, "gradient_evaluations": r.gradient_evaluations,
-                       "iterations": r.iterations, "status": r.ipopt_status if opt == "ipopt" else r.success,
+                       "I_mN": sf.misfit_mN(r), "evaluations": r.evaluations, "gradient_evaluations": r.gradient_evaluations,
+                       "iterations": r.iterations, "status": r.status if opt == "ipopt" else r.success,
                        "wall_s": time.time() - t0}
             except Exception as exc:  # noqa: BLE001 - record and go on
                 row = {"model": label, "start": k, "optimizer": opt, "hessian": hess, "scaling": sc,
@@ -59,14 +61,14 @@ def main(argv=None) -> int:
     ap.add_argument("--fe-random-only", action="store_true", help="skip the FE fit from ho2009")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
-    sf.limit_threads(1)
+    limit_threads(1)
     data = load_builtin_dokos()
     ho = get_parameter_set("ho2009")
-    pb = sf.ShearFitProblem(data, "homogeneous")
+    pb = ShearFitProblem(data, "homogeneous")
     starts = [ho] + [pb.param_dict(s) for s in sf.multistart_points(args.starts, 8, seed=1)]
     rows = [] if args.skip_homogeneous else run(pb, starts, CONFIGS, "homogeneous")
     if args.n > 0:
-        pf = sf.ShearFitProblem(data, "fe", args.n, gauss=args.fe_gauss)
+        pf = ShearFitProblem(data, "fe", args.n, gauss=args.fe_gauss)
         if args.fe_configs == "all":
             cfg = CONFIGS
         elif args.fe_configs == "gn":
@@ -76,7 +78,7 @@ def main(argv=None) -> int:
         if not args.fe_random_only:
             rows += run(pf, [ho], cfg, f"fe N={args.n} G={args.fe_gauss}")
         if args.fe_starts > 0:  # multi-start points with the multi-start bounds (upper 60)
-            pm = sf.ShearFitProblem(data, "fe", args.n, gauss=args.fe_gauss, upper=sf.MULTISTART_UPPER_BOUND)
+            pm = ShearFitProblem(data, "fe", args.n, gauss=args.fe_gauss, upper=sf.MULTISTART_UPPER_BOUND)
             fs = [pm.param_dict(pm.clip(s)) for s in sf.multistart_points(args.fe_starts, 8, seed=2)]
             rows += run(pm, fs, cfg, f"fe N={args.n} G={args.fe_gauss} random")
     if args.json:

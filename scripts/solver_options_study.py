@@ -4,13 +4,12 @@
 One problem (default: FE N = 1 cube, quadrature degree 2, G = 4 Gauss points per mode, Dokos data, ho2009
 start), one IPOPT setting per unit of work:
 
-* full space (:func:`cardiac_nlp.nlp.shear_fullspace.fit_full_space`, baseline = its defaults: exact
+* full space (:func:`cardiac_nlp.experiments.shear.fullspace.fit_full_space`, baseline = its defaults: exact
   Hessian, mu_strategy adaptive, MUMPS pivot order 0 without permuting scaling): limited-memory Hessian,
   mu_strategy monotone, nlp_scaling_method, MUMPS pivot order / permuting scaling, bound_push and
   bound_frac, tol, states initialised by forward solves or at zero, and a warm start: solve, perturb the
   data by 2 %, re-solve warm (previous primal and multipliers, ``warm_start_init_point``) vs cold;
-* reduced space (the issue-3 driver :func:`cardiac_nlp.nlp.ipopt_reduced.minimize_ipopt` when present, else
-  :func:`~cardiac_nlp.nlp.shear_fullspace.fit_reduced_space`): L-BFGS vs Gauss-Newton Hessian, mu_strategy,
+* reduced space (:func:`cardiac_nlp.nlp.minimize.minimize_ipopt`): L-BFGS vs Gauss-Newton Hessian, mu_strategy,
   nlp_scaling_method, bound_push/bound_frac, tol, and the same warm-start experiment (start at the previous
   optimum).
 
@@ -67,111 +66,78 @@ PERTURBATION = 1.02  # data scaled by this for the warm-start experiment
 
 
 def make_problem(args):
-    from cardiac_nlp.experiments.shear_data import load_builtin_dokos
+    from cardiac_nlp.experiments.shear.data import load_builtin_dokos
+    from cardiac_nlp.experiments.shear.problem import ShearFitProblem
 
-    data = load_builtin_dokos()
     kind = "homogeneous" if args.n == 0 else "fe"
-    try:
-        from cardiac_nlp.experiments.shear_fit import ShearFitProblem
-
-        opts = {"quadrature_degree": args.quadrature_degree} if kind == "fe" else {}
-        return ShearFitProblem(data, kind, max(args.n, 1), args.law, gauss=args.gauss,
-                               lower=0.01 if kind == "fe" else 1e-4, upper=60.0, model_options=opts)
-    except ImportError:  # pragma: no cover - issue-3 module missing
-        from cardiac_nlp.experiments.shear import FEShearModel, HomogeneousShearModel
-        from cardiac_nlp.nlp.shear_fullspace import make_fit_spec
-
-        model = (HomogeneousShearModel(args.law) if kind == "homogeneous"
-                 else FEShearModel(args.n, args.law, quadrature_degree=args.quadrature_degree))
-        return make_fit_spec(model, data, gauss_points=args.gauss, upper=60.0)
+    opts = {"quadrature_degree": args.quadrature_degree} if kind == "fe" else {}
+    return ShearFitProblem(load_builtin_dokos(), kind, max(args.n, 1), args.law, gauss=args.gauss,
+                           lower=0.01 if kind == "fe" else 1e-4, upper=60.0, model_options=opts)
 
 
 def _perturbed(problem):
-    """The same problem with the data forces scaled by PERTURBATION (a fresh, equivalent spec)."""
-    from cardiac_nlp.nlp.shear_fullspace import ShearFitSpec, as_fit_spec
+    """The same problem with the data forces scaled by PERTURBATION."""
+    from cardiac_nlp.experiments.shear.data import ShearData
 
-    spec = as_fit_spec(problem)
-    return ShearFitSpec(spec.model, spec.modes, spec.shears, spec.weights,
-                        {m: PERTURBATION * spec.data[m] for m in spec.modes}, spec.lower, spec.upper)
+    data = ShearData({m: (problem.data.curves[m].shear, PERTURBATION * problem.data.curves[m].force_mN)
+                      for m in problem.data.modes}, face_area_mm2=problem.data.face_area_mm2)
+    return problem.with_data(data)
+
+
+#: keys of a setting that are options of the full-space fit itself, not of IPOPT
+_FULL_DRIVER_KEYS = ("hessian", "mumps_defaults", "initialize")
 
 
 def run_full(setting: dict, args, x0) -> dict:
-    from cardiac_nlp.nlp.shear_fullspace import fit_full_space
+    from cardiac_nlp.experiments.shear.fullspace import fit_full_space
 
     opts = {"tol": args.tol, "max_iter": args.max_iter, **setting}
     kind = opts.pop("_kind", "fit")
+    driver = {k: opts.pop(k) for k in _FULL_DRIVER_KEYS if k in opts}
     problem = make_problem(args)
     if kind == "fit":
-        r = fit_full_space(problem, x0, opts)
-        return _full_row(r)
-    spec = _perturbed(problem)
+        return _row(fit_full_space(problem, x0, options=opts, **driver))
+    perturbed = _perturbed(problem)
     if kind == "cold":
-        return _full_row(fit_full_space(spec, x0, opts))
-    first = fit_full_space(problem, x0, opts)  # then re-solve the perturbed data warm
-    nlp = first.nlp
-    nlp.set_data(spec.data)
-    warm_opts = {**opts, "warm_start": first, "warm_start_bound_push": 1e-9, "warm_start_bound_frac": 1e-9,
+        return _row(fit_full_space(perturbed, x0, options=opts, **driver))
+    first = fit_full_space(problem, x0, options=opts, **driver)  # then re-solve the perturbed data warm
+    first.nlp.set_data(perturbed.data)
+    warm_opts = {**opts, "warm_start_bound_push": 1e-9, "warm_start_bound_frac": 1e-9,
                  "warm_start_slack_bound_push": 1e-9, "warm_start_slack_bound_frac": 1e-9,
                  "warm_start_mult_bound_push": 1e-9, "mu_init": 1e-6}
-    r = fit_full_space(spec, None, warm_opts)
-    row = _full_row(r)
+    row = _row(fit_full_space(first.nlp.problem, None, warm_start=first, options=warm_opts,
+                              **{k: v for k, v in driver.items() if k != "initialize"}))
     row["note"] = f"warm from the solution for the unperturbed data ({first.iterations} iterations, " \
                   f"{first.wall_s:.1f} s, not counted)"
     return row
 
 
-def _full_row(r) -> dict:
-    return {"status": r.ipopt_status, "iterations": r.iterations, "wall_s": r.wall_s, "solve_s": r.solve_s,
-            "build_s": r.build_s, "objective": r.objective, "function_evaluations": r.evaluations,
-            "gradient_evaluations": r.gradient_evaluations, "n_variables": r.n_variables,
+def _row(r) -> dict:
+    return {"status": r.status, "iterations": r.iterations, "wall_s": r.wall_s,
+            "solve_s": r.counts.get("solve_s", r.wall_s), "build_s": r.counts.get("build_s", 0.0),
+            "objective": r.objective, "function_evaluations": r.evaluations,
+            "gradient_evaluations": r.gradient_evaluations, "n_variables": r.counts.get("n_variables"),
             "params": dict(r.params), "note": ""}
 
 
 def run_reduced(setting: dict, args, x0) -> dict:
+    from cardiac_nlp.nlp.minimize import minimize_ipopt
+
     opts = {"tol": args.tol, "max_iter": args.max_iter, **setting}
     kind = opts.pop("_kind", "fit")
     hessian = opts.pop("hessian", "limited-memory")
     problem = make_problem(args)
-    target = problem
-    start = x0
-    note = ""
+    target, start, note = problem, x0, ""
     if kind != "fit":
-        if hasattr(problem, "data") and hasattr(problem, "with_model"):
-            from cardiac_nlp.experiments.shear_fit import ShearFitProblem
-            from cardiac_nlp.experiments.shear_data import ShearData
-
-            data = ShearData({m: (problem.data.curves[m].shear, PERTURBATION * problem.data.curves[m].force_mN)
-                              for m in problem.data.modes}, face_area_mm2=problem.data.face_area_mm2)
-            target = ShearFitProblem(data, problem.model_kind, max(problem.n, 1), problem.law,
-                                     gauss=problem.gauss, lower=problem.lower, upper=problem.upper,
-                                     model_options=problem.model_options)
-        else:  # pragma: no cover
-            target = _perturbed(problem)
+        target = _perturbed(problem)
         if kind == "warm":
-            first = _reduced_fit(problem, x0, hessian, opts)
-            start = [first["params"][k] for k in first["params"]]
-            note = f"started at the optimum for the unperturbed data ({first['iterations']} iterations, " \
-                   f"{first['wall_s']:.1f} s, not counted)"
-    row = _reduced_fit(target, start, hessian, opts)
+            first = minimize_ipopt(problem, x0, hessian=hessian, options=opts)
+            start = first.params
+            note = f"started at the optimum for the unperturbed data ({first.iterations} iterations, " \
+                   f"{first.wall_s:.1f} s, not counted)"
+    row = _row(minimize_ipopt(target, start, hessian=hessian, options=opts))
     row["note"] = note
     return row
-
-
-def _reduced_fit(problem, x0, hessian, opts) -> dict:
-    try:
-        from cardiac_nlp.nlp.ipopt_reduced import minimize_ipopt
-
-        r = minimize_ipopt(problem, x0, hessian=hessian, options=opts)
-        objective, status = r.I_mN ** 2, r.ipopt_status
-    except ImportError:  # pragma: no cover
-        from cardiac_nlp.nlp.shear_fullspace import fit_reduced_space
-
-        r = fit_reduced_space(problem, x0, {**opts, "hessian": hessian})
-        objective, status = r.objective, r.ipopt_status
-    return {"status": status, "iterations": r.iterations, "wall_s": r.wall_s, "solve_s": r.wall_s,
-            "build_s": 0.0, "objective": objective, "function_evaluations": r.evaluations,
-            "gradient_evaluations": r.gradient_evaluations, "n_variables": len(r.params),
-            "params": dict(r.params)}
 
 
 COLUMNS = ("setting", "path", "status", "iterations", "wall_s", "solve_s", "build_s", "objective",

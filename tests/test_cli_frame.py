@@ -98,7 +98,7 @@ def fake_plugins(monkeypatch, tmp_path):
     monkeypatch.setitem(sys.modules, "cardiac_nlp.cli.cmd_fake", fake)
     monkeypatch.setitem(sys.modules, "cardiac_nlp.cli.cmd_broken", broken)
     monkeypatch.setattr(cli, "COMMAND_MODULES",
-                        [*cli.COMMAND_MODULES, "cmd_not_written_yet", "cmd_fake", "cmd_broken"])
+                        [*cli.COMMAND_MODULES, "cmd_fake", "cmd_broken"])
     monkeypatch.chdir(tmp_path)
 
 

@@ -1,7 +1,5 @@
 """The ``cardiac-nlp lv`` command: mesh generation output and one-line errors."""
 import json
-import subprocess
-import sys
 
 import pytest
 

@@ -14,11 +14,16 @@ import numpy as np
 import pyomo.environ as pyo
 import pytest
 
-from cardiac_nlp.experiments.shear import FEShearModel, HomogeneousShearModel
+from cardiac_nlp.experiments.shear import fullspace as sfs
+from cardiac_nlp.experiments.shear.data import ShearData, load_builtin_dokos
+from cardiac_nlp.experiments.shear.model import MODES, FEShearModel, HomogeneousShearModel
+from cardiac_nlp.experiments.shear.problem import ShearFitProblem
+from cardiac_nlp.experiments.shear.synthetic import synthetic_shear_grid
 from cardiac_nlp.materials import ConstitutiveModel
 from cardiac_nlp.materials.kernels import kernels_for
 from cardiac_nlp.materials.laws import get_law
-from cardiac_nlp.nlp import shear_fullspace as sfs
+from cardiac_nlp.nlp.lifting import lifted_stress_law
+from cardiac_nlp.nlp.minimize import minimize_ipopt
 
 HO_TRUE = np.array([0.5, 5.0, 2.0, 5.0, 1.0, 5.0, 0.5, 5.0])
 HO_START = np.array([1.0, 4.0, 1.0, 4.0, 1.0, 4.0, 1.0, 4.0])
@@ -38,19 +43,40 @@ def _rel(a, b) -> float:
     return float(np.max(np.abs(a - b) / np.maximum(np.abs(b), 1e-12)))
 
 
+def _synthetic_problem(model_kind, law, true, *, modes=None, gauss=2, max_shear=0.4, noise=0.0, seed=0,
+                       **model_options):
+    """A fit problem on data of the model itself at the G Gauss points of [0, max_shear] (no interpolation
+    error), with relative Gaussian noise at the Gauss points (one draw of G values per mode, in mode order)."""
+    model = FEShearModel(1, law, **model_options) if model_kind == "fe" else HomogeneousShearModel(law)
+    rng = np.random.default_rng(seed)
+    shears = synthetic_shear_grid(max_shear, gauss=gauss)  # G Gauss points, then max_shear
+    curves = {}
+    for mode in modes or MODES:
+        t = model.forces(mode, shears, true).force
+        t[:gauss] *= 1.0 + noise * rng.standard_normal(gauss)
+        curves[mode] = (shears, t)
+    return ShearFitProblem(ShearData(curves), model_kind, 1, law, gauss=gauss, upper=60.0,
+                           lower=0.01 if model_kind == "fe" else 1e-6, model_options=model_options)
+
+
 @pytest.fixture(scope="module")
-def fe_ti_spec():
+def fe_ti_problem():
     """FE N = 1, ho-ti, 4 modes x G = 2 on synthetic data with 2 % noise (a non-zero-residual optimum)."""
-    model = FEShearModel(1, "ho-ti", quadrature_degree=2)
-    return sfs.synthetic_fit_spec(model, HO_TRUE[:4], modes=("FS", "FN", "SF", "NS"), gauss_points=2,
-                                  max_shear=0.3, noise=0.02, seed=1)
+    return _synthetic_problem("fe", "ho-ti", HO_TRUE[:4], modes=("FS", "FN", "SF", "NS"), gauss=2, max_shear=0.3,
+                              noise=0.02, seed=1, quadrature_degree=2)
+
+
+def _reduced_gn(problem, start):
+    """The reduced twin on the parameters themselves (no log scaling: parameters at their lower bound are
+    then resolved as sharply as in the full space, where the objective is flat in log m)."""
+    return minimize_ipopt(problem, start, hessian="gauss-newton", scaling="none",
+                          options={"tol": 1e-10, "acceptable_tol": 1e-9, "acceptable_iter": 2})
 
 
 @pytest.fixture(scope="module")
-def fe_ti_fits(fe_ti_spec):
-    full = sfs.fit_full_space(fe_ti_spec, HO_START[:4], {"tol": 1e-10})
-    reduced = sfs.fit_reduced_space(fe_ti_spec, HO_START[:4], {"tol": 1e-10, "hessian": "gauss-newton",
-                                                               "acceptable_tol": 1e-9, "acceptable_iter": 2})
+def fe_ti_fits(fe_ti_problem):
+    full = sfs.fit_full_space(fe_ti_problem, HO_START[:4], options={"tol": 1e-10})
+    reduced = _reduced_gn(fe_ti_problem, HO_START[:4])
     return full, reduced
 
 
@@ -58,7 +84,7 @@ def fe_ti_fits(fe_ti_spec):
 @pytest.mark.parametrize("law", ["ho", "ho-ti"])
 def test_lifted_law_reproduces_the_compiled_stress_kernel(law):
     model = ConstitutiveModel(get_law(law), isochoric=True)
-    lifted, free = sfs.lifted_stress_law(model, fibres=np.eye(3))
+    lifted, free = lifted_stress_law(model, fibres=np.eye(3))
     assert free == model.field_names and lifted.n_aux < 15 and lifted.nodes_per_point < 700
     rng = np.random.default_rng(0)
     n = 50
@@ -76,7 +102,7 @@ def test_fibre_frame_rotation_of_the_active_strain_law():
     """P(F; f, s, n) = P~(F Q^T; e1, e2, e3) Q: the LV path lifts the axis-aligned law in the fibre frame."""
     model = ConstitutiveModel(get_law("ho-ti"), isochoric=True, active_strain=True)
     mat = {"a": 2.28, "b": 9.726, "a_f": 1.685, "b_f": 15.779}
-    lifted, free = sfs.lifted_stress_law(model, fibres=np.eye(3), fixed_fields=mat)
+    lifted, free = lifted_stress_law(model, fibres=np.eye(3), fixed_fields=mat)
     assert free == ("gamma",)
     rng = np.random.default_rng(1)
     n = 20
@@ -96,9 +122,9 @@ def test_fibre_frame_rotation_of_the_active_strain_law():
 
 # ------------------------------------------------------------------------------------------ model structure
 def test_full_space_model_is_a_concrete_model_with_the_expected_equalities():
-    model = FEShearModel(1, "ho", quadrature_degree=2)
-    spec = sfs.synthetic_fit_spec(model, HO_TRUE, modes=("FS", "NS"), gauss_points=2)
-    nlp = sfs.build_full_space_model(spec, HO_START)
+    problem = _synthetic_problem("fe", "ho", HO_TRUE, modes=("FS", "NS"), gauss=2, quadrature_degree=2)
+    model = problem.model
+    nlp = sfs.build_full_space(problem, HO_START)
     m = nlp.model
     assert isinstance(m, pyo.ConcreteModel)
     from pyomo.core.base.block import BlockData
@@ -107,7 +133,7 @@ def test_full_space_model_is_a_concrete_model_with_the_expected_equalities():
     pb, _ = model.problem("FS")
     n_free = pb.n_free
     n_pts = pb.cq.dx.size  # 6 cells x 4 points
-    n_aux = nlp.law.n_aux
+    n_aux = nlp.counts["n_aux"]
     per_point = 9 + 1 + n_aux + 9 + 1  # F, p_q, aux, P, J - 1
     per_state_lifted = n_pts * per_point + 1  # + reaction t
     assert _equality_rows(m) == 4 * (n_free + per_state_lifted)
@@ -122,58 +148,50 @@ def test_full_space_model_is_a_concrete_model_with_the_expected_equalities():
     assert bridge.n == len(free_vars) and bridge.m == _equality_rows(m)
     assert np.abs(bridge.constraints(bridge.x0) - bridge.g_lower).max() < 1e-9
     assert bridge.template_counts["constraint_templates"] < 30  # a handful of templates for all points
-    assert np.allclose(nlp.forces()["FS"], model.forces("FS", spec.shears["FS"], HO_START).force,
+    assert np.allclose(nlp.forces()["FS"], model.forces("FS", problem.points["FS"][0], HO_START).force,
                        rtol=1e-9, atol=1e-12)
 
 
 def test_homogeneous_full_space_has_only_parameters_and_matches_the_reduced_optimum():
-    model = HomogeneousShearModel("ho")
-    spec = sfs.synthetic_fit_spec(model, HO_TRUE, gauss_points=5, noise=0.05, seed=0)
-    full = sfs.fit_full_space(spec, HO_START, {"tol": 1e-10})
-    reduced = sfs.fit_reduced_space(spec, HO_START, {"tol": 1e-10, "hessian": "gauss-newton"})
+    problem = _synthetic_problem("homogeneous", "ho", HO_TRUE, gauss=5, noise=0.05, seed=0)
+    full = sfs.fit_full_space(problem, HO_START, options={"tol": 1e-10})
+    reduced = minimize_ipopt(problem, HO_START, hessian="gauss-newton", scaling="none", options={"tol": 1e-10})
     assert full.success and reduced.success
-    assert full.n_variables == 8 and full.n_constraints == 0
+    assert full.counts["n_variables"] == 8 and full.counts["n_constraints"] == 0
     assert _rel(full.x, reduced.x) < 1e-4
     assert abs(full.objective - reduced.objective) <= 1e-6 * reduced.objective
-    assert full.I_mN == pytest.approx(np.sqrt(full.objective))
-    # bound multipliers: Pyomo signs (z_L >= 0), equal in both paths where a bound is active
-    for k in spec.param_names:
-        assert full.multipliers["bounds_lower"][k] >= -1e-8
-        assert full.multipliers["bounds_lower"][k] == pytest.approx(reduced.multipliers["bounds_lower"][k],
-                                                                    rel=1e-3, abs=1e-6)
+    assert full.report["I_mN"] == pytest.approx(np.sqrt(full.objective))
+    # bound multipliers: IPOPT signs (z >= 0), physical units, equal in both paths where a bound is active
+    for k in problem.param_names:
+        assert full.multipliers["lower"][k] >= -1e-8
+        assert full.multipliers["lower"][k] == pytest.approx(reduced.multipliers["lower"][k], rel=1e-3, abs=1e-6)
 
 
-def test_fit_full_space_reads_the_issue3_fit_problem():
-    from cardiac_nlp.experiments.shear_fit import ShearFitProblem
-    from cardiac_nlp.experiments.shear_data import load_builtin_dokos
-
+def test_full_space_fit_of_the_dokos_data_reports_the_misfit_of_the_problem():
     problem = ShearFitProblem(load_builtin_dokos(), "homogeneous", gauss=4, upper=60.0)
-    spec = sfs.as_fit_spec(problem)
-    assert spec.modes == problem.modes and not spec.is_fe
-    assert np.allclose(spec.shears["FS"], problem.points["FS"][0])
     res = sfs.fit_full_space(problem, [0.059, 8.023, 18.472, 16.026, 2.481, 11.120, 0.216, 11.436])
-    assert res.success and res.I_mN == pytest.approx(problem.misfit(res.params), rel=1e-8)  # misfit is I (mN)
+    assert res.success and res.report["I_mN"] == pytest.approx(problem.misfit(res.params), rel=1e-8)
 
 
 # ------------------------------------------------------------------------------------------ FE cube
 def test_fe_full_and_reduced_reach_the_same_optimum(fe_ti_fits):
     full, reduced = fe_ti_fits
-    assert full.success and reduced.success, (full.status_msg, reduced.status_msg)
+    assert full.success and reduced.success, (full.message, reduced.message)
     assert _rel(full.x, reduced.x) < 1e-4
     assert abs(full.objective - reduced.objective) <= 1e-6 * reduced.objective
-    assert full.n_variables > 100 * reduced.n_variables
+    assert full.counts["n_variables"] > 100 * reduced.counts["n_variables"]
 
 
 def test_forward_residual_at_the_full_space_states(fe_ti_fits):
     full, _ = fe_ti_fits
     residuals = sfs.state_residuals(full.nlp)
-    assert len(residuals) == full.nlp.spec.n_states
+    problem = full.nlp.problem
+    assert len(residuals) == sum(problem.points[m][0].size for m in problem.modes)
     assert max(residuals.values()) <= 1e-8
     # the reduced model's forces at the full-space parameters are the full-space reactions
-    spec = full.nlp.spec
     forces = full.nlp.forces()
-    for mode in spec.modes:
-        t = spec.model.forces(mode, spec.shears[mode], full.x).force
+    for mode in problem.modes:
+        t = problem.model.forces(mode, problem.points[mode][0], full.x).force
         assert np.allclose(forces[mode], t, rtol=1e-7, atol=1e-9)
 
 
@@ -184,35 +202,37 @@ def test_equilibrium_duals_are_the_reduced_adjoint_states(fe_ti_fits):
     assert check["relative_error"] < 1e-6
 
 
-def test_warm_start_after_new_data_reuses_the_compiled_nlp(fe_ti_spec, fe_ti_fits):
+def test_warm_start_after_new_data_reuses_the_compiled_nlp(fe_ti_problem, fe_ti_fits):
     full, _ = fe_ti_fits
     nlp = full.nlp
-    nlp.set_data({m: 1.01 * fe_ti_spec.data[m] for m in fe_ti_spec.modes})
-    warm = sfs.fit_full_space(nlp.spec, None, {"warm_start": full, "tol": 1e-10, "mu_init": 1e-6,
-                                               "warm_start_bound_push": 1e-9, "warm_start_mult_bound_push": 1e-9})
-    assert warm.success and warm.build_s == 0.0 and warm.iterations <= 10
-    cold = sfs.fit_reduced_space(nlp.spec, HO_START[:4], {"tol": 1e-10, "hessian": "gauss-newton",
-                                                          "acceptable_tol": 1e-9, "acceptable_iter": 2})
+    data = fe_ti_problem.data
+    nlp.set_data(ShearData({m: (c.shear, 1.01 * c.force_mN) for m, c in data.curves.items()},
+                           face_area_mm2=data.face_area_mm2))
+    warm = sfs.fit_full_space(nlp.problem, None, warm_start=full,
+                              options={"tol": 1e-10, "mu_init": 1e-6, "warm_start_bound_push": 1e-9,
+                                       "warm_start_mult_bound_push": 1e-9})
+    assert warm.success and warm.counts["build_s"] == 0.0 and warm.iterations <= 10
+    cold = _reduced_gn(nlp.problem, HO_START[:4])
     # the perturbed optimum has b_f at its bound, where the reduced Gauss-Newton iterate stops at 0.0102:
     # compare relative to the parameter scale, and the objective
     assert np.abs(warm.x - cold.x).max() < 1e-4 * np.abs(cold.x).max()
     assert warm.objective <= cold.objective * (1 + 1e-6)
-    nlp.set_data(fe_ti_spec.data)
+    nlp.set_data(data)
 
 
 # ------------------------------------------------------------------------------------------ LV
 @pytest.fixture(scope="module")
 def small_lv():
-    from cardiac_nlp.nlp import lv_fullspace as lv
+    from cardiac_nlp.experiments.lv import contraction as lv
 
     return lv.make_lv_problem(resolution=(3, 6, 1))
 
 
 def test_lv_full_space_model_reproduces_the_mechanics_residual(small_lv):
-    from cardiac_nlp.nlp import lv_fullspace as lv
+    from cardiac_nlp.experiments.lv import contraction_fullspace as lvf
     from cardiac_nlp.nlp.pyomo_bridge import PyomoNLP
 
-    nlp = lv.build_lv_full_space_model(small_lv, 0.03)
+    nlp = lvf.build_full_space(small_lv, 0.03)
     c = nlp.counts
     pb = small_lv.mechanics
     assert c["equilibrium"] == pb.n_free
@@ -228,7 +248,7 @@ def test_lv_full_space_model_reproduces_the_mechanics_residual(small_lv):
 
 
 def test_lv_reduced_gradient_matches_finite_differences(small_lv):
-    from cardiac_nlp.nlp import lv_fullspace as lv
+    from cardiac_nlp.experiments.lv import contraction as lv
 
     rng = np.random.default_rng(3)
     g0 = 0.03 + 0.01 * rng.random(small_lv.n_gamma)
@@ -241,13 +261,15 @@ def test_lv_reduced_gradient_matches_finite_differences(small_lv):
 
 
 def test_lv_full_and_reduced_agree_and_duals_are_adjoints(small_lv):
-    from cardiac_nlp.nlp import lv_fullspace as lv
+    from cardiac_nlp.experiments.lv import contraction_fit as lv
+    from cardiac_nlp.experiments.lv import contraction_fullspace as lvf
 
-    full = lv.solve_lv_full_space(small_lv, 0.02, {"tol": 1e-10})
-    reduced = lv.solve_lv_reduced(small_lv, 0.02, {"tol": 1e-10})
+    full = lv.fit_contraction(small_lv, 0.02, space="full", options={"tol": 1e-10})
+    reduced = lv.fit_contraction(small_lv, 0.02, options={"tol": 1e-10})
     assert full.success and reduced.success
-    assert np.abs(full.gamma - reduced.gamma).max() < 1e-4 * max(full.gamma.max(), 1e-3) * 10
+    g_full, g_red = np.asarray(full.params["gamma"]), np.asarray(reduced.params["gamma"])
+    assert np.abs(g_full - g_red).max() < 1e-4 * max(g_full.max(), 1e-3) * 10
     assert abs(full.objective - reduced.objective) <= 1e-6 * full.objective
     assert lv.lv_state_residual(small_lv, full) <= 1e-8
-    check = lv.compare_lv_duals(small_lv, full)
+    check = lvf.compare_duals(small_lv, full)
     assert check["scale"] == pytest.approx(1.0, abs=1e-6) and check["relative_error"] < 1e-6

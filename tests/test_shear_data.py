@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from cardiac_nlp.errors import InputError
-from cardiac_nlp.experiments.shear_data import (BUILTIN_DOKOS, MODES, ShearData, load_builtin_dokos,
+from cardiac_nlp.experiments.shear.data import (BUILTIN_DOKOS, MODES, ShearData, load_builtin_dokos,
                                                 load_shear_data)
 
 

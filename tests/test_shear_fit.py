@@ -14,10 +14,14 @@ import pytest
 
 from cardiac_nlp.cli.main import main
 from cardiac_nlp.errors import InputError
-from cardiac_nlp.experiments import shear_fit as sf
 from cardiac_nlp.experiments.parameter_sets import get_parameter_set, resolve_parameters
-from cardiac_nlp.experiments.shear import MODES, make_shear_model, parse_mode
-from cardiac_nlp.experiments.shear_data import ShearData, load_builtin_dokos
+from cardiac_nlp.experiments.shear import fit as sf
+from cardiac_nlp.experiments.shear.data import ShearData, load_builtin_dokos
+from cardiac_nlp.experiments.shear.identifiability import identifiability
+from cardiac_nlp.experiments.shear.model import MODES, make_shear_model, parse_mode
+from cardiac_nlp.experiments.shear.problem import ShearFitProblem, taylor_check
+from cardiac_nlp.experiments.shear.synthetic import synthetic_data, synthetic_shear_grid
+from cardiac_nlp.runtime.threads import limit_threads
 from cardiac_nlp.runtime.checkpoint import Checkpoint
 
 TARGET = get_parameter_set("synthetic-target")  # Table 2.1: 80 % of ho2009
@@ -26,9 +30,9 @@ START = {k: 1.25 * v for k, v in TARGET.items()}  # 125 % of the target
 
 @pytest.fixture(scope="module", autouse=True)
 def _one_thread():
-    sf.limit_threads(1)  # tiny cubes: OpenMP threads only add overhead (and spin on a loaded machine)
+    limit_threads(1)  # tiny cubes: OpenMP threads only add overhead (and spin on a loaded machine)
     yield
-    sf.limit_threads(os.cpu_count() or 1)
+    limit_threads(os.cpu_count() or 1)
 
 
 def _max_rel(problem, params, target) -> float:
@@ -59,7 +63,7 @@ def test_parameter_sets_and_resolution():
 def test_eps_rel_and_misfit_on_known_data():
     # t_data = c on [0, 1]: Gauss (exact) I^2 = 1/3, midpoint rule over the one interval I^2 = 1/4
     data = ShearData({"FS": (np.array([0.0, 1.0]), np.array([0.0, 1.0]))})
-    pb = sf.ShearFitProblem(data, "homogeneous", gauss=5)
+    pb = ShearFitProblem(data, "homogeneous", gauss=5)
     assert pb.eps_rel() == pytest.approx((math.sqrt(1 / 3) - 0.5) / 0.5, rel=1e-12)
     # misfit = sqrt(sum_k w_k (t_model - t_data)^2), by hand
     c, w, t = pb.points["FS"]
@@ -67,15 +71,15 @@ def test_eps_rel_and_misfit_on_known_data():
     assert pb.misfit(get_parameter_set("ho2009")) == pytest.approx(math.sqrt(np.sum(w * (model - t) ** 2)),
                                                                    rel=1e-13)
     # the packaged data: G = 9 already gives eps_rel < 1 % (thesis §2.2.6), G = 40 is the default
-    dokos = sf.ShearFitProblem(load_builtin_dokos(), "homogeneous")
+    dokos = ShearFitProblem(load_builtin_dokos(), "homogeneous")
     assert dokos.gauss == 40 and dokos.eps_rel() < 0.01
     assert load_builtin_dokos().relative_gauss_error(9) < 0.01
 
 
 def test_homogeneous_gradient_and_gauss_newton_match_finite_differences():
-    pb = sf.ShearFitProblem(load_builtin_dokos(), "homogeneous", gauss=10)
+    pb = ShearFitProblem(load_builtin_dokos(), "homogeneous", gauss=10)
     m = pb.param_vector(get_parameter_set("goektepe2011"))
-    ev = pb.evaluate(m)
+    ev = pb.misfit_evaluation(m)
     fd = pb.fd_gradient(m, rel_step=1e-7, scheme="central")
     assert np.allclose(ev.gradient, fd, rtol=1e-5, atol=1e-7 * np.abs(fd).max())
     H = ev.gauss_newton
@@ -88,7 +92,7 @@ def test_homogeneous_gradient_and_gauss_newton_match_finite_differences():
 
 def test_surface_force_matches_the_homogeneous_analytic_stress():
     """force='dpsi_dF' (thesis eq. 2.16 without pressure) on a prescribed homogeneous shear."""
-    from cardiac_nlp.experiments.shear_surface import surface_force_and_partials
+    from cardiac_nlp.experiments.shear.surface import surface_force_and_partials
     ho = get_parameter_set("ho2009")
     fe = make_shear_model("fe", 1, force="dpsi_dF")
     hom = make_shear_model("homogeneous")
@@ -110,7 +114,7 @@ def test_surface_force_matches_the_homogeneous_analytic_stress():
 
 def test_plate_restricted_reaction_equals_the_full_assembly():
     """The reaction partials assembled on the plate cells only equal e.R_full, K_full^T e, e.dR/dm."""
-    from cardiac_nlp.experiments.shear_surface import reaction_force_and_partials
+    from cardiac_nlp.experiments.shear.surface import reaction_force_and_partials
     ho = get_parameter_set("ho2009")
     fe = make_shear_model("fe", 2)
     for mode in ("FS", "NF"):
@@ -134,9 +138,9 @@ def test_taylor_remainder_is_second_order_for_the_fe_cube(n):
     """Thesis eq. 2.21, all eight parameters perturbed at once."""
     # N = 2: the modes FS, SF, NS already involve all eight parameters (fibre, sheet and fs terms)
     modes = None if n == 1 else ("FS", "SF", "NS")
-    pb = sf.ShearFitProblem(load_builtin_dokos(), "fe", n, gauss=4, modes=modes,
+    pb = ShearFitProblem(load_builtin_dokos(), "fe", n, gauss=4, modes=modes,
                             model_options={"max_shear_increment": 0.1})  # fewer continuation steps: faster
-    res = sf.taylor_check(pb, get_parameter_set("ho2009"), seed=n)
+    res = taylor_check(pb, get_parameter_set("ho2009"), seed=n)
     assert res["min_rate"] >= 1.9, res["rates"]
     assert all(v != 0 for v in res["direction"].values()) and len(res["direction"]) == 8
 
@@ -144,8 +148,8 @@ def test_taylor_remainder_is_second_order_for_the_fe_cube(n):
 @pytest.mark.slow
 @pytest.mark.parametrize("force", ["reaction", "dpsi_dF"])
 def test_taylor_per_parameter_fe(force):
-    pb = sf.ShearFitProblem(load_builtin_dokos(), "fe", 1, gauss=4, model_options={"force": force})
-    res = sf.taylor_check(pb, get_parameter_set("ho2009"), per_parameter=True)
+    pb = ShearFitProblem(load_builtin_dokos(), "fe", 1, gauss=4, model_options={"force": force})
+    res = taylor_check(pb, get_parameter_set("ho2009"), per_parameter=True)
     assert res["min_rate"] >= 1.9
     assert min(v["min_rate"] for v in res["per_parameter"].values()) >= 1.9
 
@@ -165,9 +169,9 @@ def test_failed_forward_solves_become_infeasible_points(optimizer, monkeypatch):
 
     monkeypatch.setattr(pb.model, "forces", forces)
     res = sf.fit(pb, get_parameter_set("ho2009"), optimizer=optimizer)
-    assert res.extra["failed_evaluations"] > 0 and pb.stats["failures"] > 0
-    assert res.params["a"] <= 0.2 and math.isfinite(res.I_mN)
-    assert res.I_mN < pb.misfit(get_parameter_set("ho2009"))
+    assert res.counts["failed_evaluations"] > 0 and pb.stats["failures"] > 0
+    assert res.params["a"] <= 0.2 and math.isfinite(sf.misfit_mN(res))
+    assert sf.misfit_mN(res) < pb.misfit(get_parameter_set("ho2009"))
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -176,12 +180,12 @@ def test_failed_forward_solves_become_infeasible_points(optimizer, monkeypatch):
 
 def test_table_2_1_homogeneous_recovers_the_target():
     G = 40
-    data = sf.synthetic_data(make_shear_model("homogeneous"), TARGET, shears=sf.synthetic_shear_grid(gauss=G))
-    pb = sf.ShearFitProblem(data, "homogeneous", gauss=G)
+    data = synthetic_data(make_shear_model("homogeneous"), TARGET, shears=synthetic_shear_grid(gauss=G))
+    pb = ShearFitProblem(data, "homogeneous", gauss=G)
     res = sf.fit(pb, START)
-    assert res.success and res.ipopt_status in (0, 1)
+    assert res.success and res.status in (0, 1)
     assert _max_rel(pb, res.params, TARGET) <= 1e-4
-    assert res.I_mN < 1e-5
+    assert sf.misfit_mN(res) < 1e-5
     # SLSQP (the thesis's optimiser) gets there too
     res2 = sf.fit(pb, START, optimizer="slsqp")
     assert _max_rel(pb, res2.params, TARGET) <= 1e-4
@@ -189,17 +193,17 @@ def test_table_2_1_homogeneous_recovers_the_target():
 
 def _fe_table_2_1(G, **model_options):
     fe = make_shear_model("fe", 1, **model_options)
-    data = sf.synthetic_data(fe, TARGET, shears=sf.synthetic_shear_grid(gauss=G))
-    pb = sf.ShearFitProblem(data, "fe", 1, gauss=G, model_options=model_options)
+    data = synthetic_data(fe, TARGET, shears=synthetic_shear_grid(gauss=G))
+    pb = ShearFitProblem(data, "fe", 1, gauss=G, model_options=model_options)
     res = sf.fit(pb, START, hessian="gauss-newton")
-    assert res.ipopt_status in (0, 1), res.status_message
+    assert res.status in (0, 1), res.message
     assert _max_rel(pb, res.params, TARGET) <= 1e-3
     return res
 
 
 def test_table_2_1_fe_n1_recovers_the_target_small_G():
     res = _fe_table_2_1(6, max_shear_increment=0.125)  # continuation steps = the 6 Gauss points: faster
-    assert res.I_mN < 1e-4
+    assert sf.misfit_mN(res) < 1e-4
 
 
 @pytest.mark.slow
@@ -222,7 +226,7 @@ def test_multistart_points_are_seeded_and_follow_the_thesis_recipe():
 
 
 def _small_problem():
-    return sf.ShearFitProblem(load_builtin_dokos(), "homogeneous", gauss=12)
+    return ShearFitProblem(load_builtin_dokos(), "homogeneous", gauss=12)
 
 
 def test_interrupted_multistart_resumes_to_identical_results(tmp_path, monkeypatch):
@@ -259,13 +263,13 @@ def test_mesh_continuation_checkpoints_each_level(tmp_path):
     runs = sf.mesh_continuation(pb, get_parameter_set("ho2009"), ["homogeneous"], checkpoint=ck)
     assert "level-homogeneous" in ck
     again = sf.mesh_continuation(pb, get_parameter_set("ho2009"), ["homogeneous"], checkpoint=ck)
-    assert again[0][1].params == runs[0][1].params and again[0][1].I_mN == runs[0][1].I_mN
+    assert again[0][1].params == runs[0][1].params and again[0][1].objective == runs[0][1].objective
 
 
 def test_identifiability_reports_standard_errors_and_sloppy_directions():
     pb = _small_problem()
     res = sf.fit(pb, get_parameter_set("ho2009"))
-    ident = sf.identifiability(pb, res.params)
+    ident = identifiability(pb, res.params)
     assert set(ident["standard_errors"]) == set(pb.param_names)
     C = np.array(ident["correlation"], float)
     assert np.allclose(np.diag(C), 1) and np.allclose(C, C.T)
@@ -318,14 +322,8 @@ def test_cli_shear_fit_and_synthetic(capfd, tmp_path):
     assert ms["multistart"]["starts"] == 2 and (tmp_path / "ms" / "multistart.png").is_file()
 
 
-def test_cli_full_space_agrees_with_the_reduced_space_or_is_reported_missing(capfd, tmp_path):
-    import importlib.util
+def test_cli_full_space_agrees_with_the_reduced_space(capfd, tmp_path):
     argv = ["shear", "fit", "--model", "homogeneous", "--gauss", "4"]
-    if importlib.util.find_spec("cardiac_nlp.nlp.shear_fullspace") is None:
-        code = main([*argv, "--space", "full", "--out", str(tmp_path / "o")])
-        _, err = capfd.readouterr()
-        assert code == 2 and "full space not available" in err and not (tmp_path / "o").exists()
-        return
     full = _run_json(capfd, *argv, "--space", "full", "--out", str(tmp_path / "full"))
     red = _run_json(capfd, *argv, "--out", str(tmp_path / "red"))
     assert full["space"] == "full" and full["I_mN"] == pytest.approx(red["I_mN"], rel=1e-7)

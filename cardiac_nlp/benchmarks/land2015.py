@@ -16,7 +16,6 @@ it when it is present.
 """
 from __future__ import annotations
 
-import importlib
 import logging
 import time
 from typing import Sequence
@@ -123,15 +122,6 @@ def run_problem1_refinement(refinements: Sequence[int] = (1, 2, 3, 4), **kw) -> 
             "point": runs[-1]["point"], "dofs": runs[-1]["dofs"], "newton_iterations": runs[-1]["newton_iterations"]}
 
 
-def _ventricle_module():
-    try:
-        return importlib.import_module("cardiac_nlp.benchmarks.land2015_ventricle")
-    except ModuleNotFoundError as exc:
-        if exc.name and exc.name.endswith("land2015_ventricle"):
-            return None
-        raise
-
-
 def run_land2015(problem: int = 1, refine: Sequence[int] | None = None, **kw) -> dict:
     """Dispatcher: Problem 1 here (one mesh, or a refinement study if ``refine`` lists several), Problems 2/3
     from :mod:`cardiac_nlp.benchmarks.land2015_ventricle` (``run_problem2/3(**kw)``; ``refine`` is passed on
@@ -143,12 +133,9 @@ def run_land2015(problem: int = 1, refine: Sequence[int] | None = None, **kw) ->
             return run_problem1(ks[0], **kw)
         return run_problem1_refinement(ks, **kw)
     if problem in (2, 3):
-        mod = _ventricle_module()
-        fn = getattr(mod, f"run_problem{problem}", None) if mod is not None else None
-        if fn is None:
-            raise InputError(f"Land 2015 problem {problem} (LV ellipsoid) is not available in this installation",
-                             field="problem", fix="use --problem 1, or install cardiac_nlp.benchmarks."
-                                                  "land2015_ventricle")
+        from . import land2015_ventricle
+
+        fn = land2015_ventricle.run_problem2 if problem == 2 else land2015_ventricle.run_problem3
         if refine:
             if len(refine) == 1:
                 kw["refinement"] = refine[0]

@@ -33,7 +33,7 @@ epicardial apex converges monotonically; the non-isochoric law gives -12.06 on l
 without active tension (-22.05 mm on level 0).  With S_active = T_a f0 x f0 (which can only shorten fibres) the quoted value is not reachable;
 the reference or the definition it belongs to needs checking.
 
-Formulation note (measured, see the issue report): with the *non-isochoric* energy
+Formulation note (measured): with the *non-isochoric* energy
 psi(C) = C/2 (exp(Q(C)) - 1) the discrete P2-P1 Problem 2 cannot be continued past 3.8 kPa (level 0),
 2.3 kPa (level 1) or 1.9 kPa (level 1 with 4 element layers): Newton stagnates, with or without line search,
 while J at the endocardial quadrature points falls to 0.3-0.4 and below: the exponential energy decreases

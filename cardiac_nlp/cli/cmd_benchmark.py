@@ -29,7 +29,8 @@ def register(subparsers) -> None:
                                       "beam [0,10]x[0,1]x[0,1] mm clamped at x = 0 under 0.004 kPa follower "
                                       "pressure on z = 0; reports the deformed position of (10, 0.5, 1) "
                                       "(reference solutions: z ~ 4.1-4.2 mm).  Problems 2 and 3: LV "
-                                      "ellipsoid (when cardiac_nlp.benchmarks.land2015_ventricle is installed).")
+                                      "ellipsoid inflation to 10 kPa and active contraction (reference apex "
+                                      "positions in the paper).")
     land.add_argument("--problem", type=int, choices=[1, 2, 3], default=1, help="problem number (default 1)")
     land.add_argument("--refine", type=int_list, default=None, metavar="K1,K2,...",
                       help="mesh levels; problem 1: (10k) x k x k boxes (default 1); several levels give a "

@@ -12,8 +12,8 @@ from collections.abc import Callable
 
 
 def _check_shear(path: str, args: argparse.Namespace) -> dict:
-    """Simple-shear CSV (see :mod:`cardiac_nlp.experiments.shear_data`)."""
-    from cardiac_nlp.experiments.shear_data import load_shear_data
+    """Simple-shear CSV (see :mod:`cardiac_nlp.experiments.shear.data`)."""
+    from cardiac_nlp.experiments.shear.data import load_shear_data
 
     data = load_shear_data(path, face_area_mm2=args.face_area)
     return {"kind": "shear", **data.summary()}

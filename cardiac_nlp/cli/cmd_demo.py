@@ -19,9 +19,12 @@ DEFAULT_OUT = "cardiac-nlp-demo"
 
 
 def _shear_part(out, args, ctx) -> dict:
-    from cardiac_nlp.experiments import shear_fit as sf
     from cardiac_nlp.experiments.parameter_sets import get_parameter_set
-    from cardiac_nlp.experiments.shear_data import load_builtin_dokos
+    from cardiac_nlp.experiments.shear import figures
+    from cardiac_nlp.experiments.shear import fit as sf
+    from cardiac_nlp.experiments.shear.data import load_builtin_dokos
+    from cardiac_nlp.experiments.shear.problem import ShearFitProblem
+    from cardiac_nlp.reports.tables import write_csv
     from cardiac_nlp.runtime.checkpoint import atomic_write_json
 
     log = ctx.logger
@@ -29,10 +32,10 @@ def _shear_part(out, args, ctx) -> dict:
     folder.mkdir()
     data = load_builtin_dokos()
     init = get_parameter_set("ho2009", "ho")
-    hom = sf.ShearFitProblem(data, "homogeneous", gauss=args.gauss)
+    hom = ShearFitProblem(data, "homogeneous", gauss=args.gauss)
     log.info("shear: homogeneous fit from ho2009 (G = %d)", args.gauss)
     r_hom = sf.fit(hom, init)
-    fe = sf.ShearFitProblem(data, "fe", args.n, gauss=args.gauss,
+    fe = ShearFitProblem(data, "fe", args.n, gauss=args.gauss,
                             model_options={"quadrature_degree": args.quadrature_degree})
     runs = {"homogeneous": (hom, r_hom)}
     log.info("shear: FE N = %d (%d dofs per state), reduced space from the homogeneous optimum", args.n, fe.dofs)
@@ -42,15 +45,15 @@ def _shear_part(out, args, ctx) -> dict:
         runs["fe-full"] = (fe, sf.fit(fe, r_hom.params, optimizer="ipopt", space="full"))
     table = []
     for name, (pb, res) in runs.items():
-        rows = sf.stress_strain_rows(pb, pb.param_vector(res.params))
-        sf.write_csv(folder / f"stress_strain_{name}.csv", rows)
-        sf.plot_stress_strain(rows, folder / f"stress_strain_{name}.png",
-                              title=f"{name} ({pb.label}): I = {res.I_mN:.4g} mN")
+        rows = figures.stress_strain_rows(pb, pb.param_vector(res.params))
+        write_csv(folder / f"stress_strain_{name}.csv", rows)
+        figures.plot_stress_strain(rows, folder / f"stress_strain_{name}.png",
+                                   title=f"{name} ({pb.label}): I = {sf.misfit_mN(res):.4g} mN")
         atomic_write_json(folder / f"result_{name}.json", res.to_dict())
-        table.append({"run": name, "model": pb.label, "I_mN": res.I_mN, "iterations": res.iterations,
+        table.append({"run": name, "model": pb.label, "I_mN": sf.misfit_mN(res), "iterations": res.iterations,
                       "evaluations": res.evaluations, "gradient_evaluations": res.gradient_evaluations,
-                      "wall_s": res.wall_s, "ipopt_status": res.ipopt_status, **res.params})
-    sf.write_csv(folder / "comparison.csv", table)
+                      "wall_s": res.wall_s, "ipopt_status": res.status, **res.params})
+    write_csv(folder / "comparison.csv", table)
     _plot_histories(runs, folder / "convergence.png")
     return {"eps_rel": hom.eps_rel(), "gauss": args.gauss, "n": args.n, "runs": table}
 

@@ -5,7 +5,7 @@ Subcommands (JSON keys are a contract; more keys may be added, none removed):
 * ``shear forward --model {homogeneous,fe} [--n N] --params NAME_OR_JSON --mode MODE --shear 0.1,0.3``
   -> ``{"mode", "shear", "force_mN", ...}``
 * ``shear synthetic --params NAME --scale 0.8 --model ... [--n N] [--gauss G] --out data.csv``
-  -> a CSV (``mode,shear,force_mN,stress_kPa``) that :func:`~cardiac_nlp.experiments.shear_data.load_shear_data`
+  -> a CSV (``mode,shear,force_mN,stress_kPa``) that :func:`~cardiac_nlp.experiments.shear.data.load_shear_data`
   reads.  Shear grid: 50 equispaced values in (0, 0.5] per mode (``--max-shear``, ``--points``); with
   ``--gauss G`` the G Gauss points of [0, max-shear] plus max-shear itself, so a fit with the same G samples
   the synthetic forces exactly (thesis Table 2.1 test).
@@ -56,14 +56,14 @@ def _data(spec: str | None, gauss: int | None = None):
     """Shear data: a CSV path, ``builtin`` (the packaged Dokos data), or ``synthetic:MODEL`` with MODEL
     ``homogeneous`` or ``feN`` -- the Table 2.1 data: forces of that model at the ``synthetic-target``
     parameters (80 % of ho2009) at the G Gauss points of [0, 0.5] (plus 0.5), computed on the fly."""
-    from cardiac_nlp.experiments.shear_data import BUILTIN_DOKOS, load_shear_data
+    from cardiac_nlp.experiments.shear.data import BUILTIN_DOKOS, load_shear_data
     if spec in (None, "", "builtin", "dokos", BUILTIN_DOKOS):
         return load_shear_data(BUILTIN_DOKOS)
     text = str(spec)
     if text.lower().startswith("synthetic:"):
         from cardiac_nlp.experiments.parameter_sets import get_parameter_set
-        from cardiac_nlp.experiments.shear import make_shear_model
-        from cardiac_nlp.experiments.shear_fit import synthetic_data, synthetic_shear_grid
+        from cardiac_nlp.experiments.shear.model import make_shear_model
+        from cardiac_nlp.experiments.shear.synthetic import synthetic_data, synthetic_shear_grid
         kind = text.split(":", 1)[1].strip().lower()
         if kind in ("homogeneous", "hom"):
             model = make_shear_model("homogeneous")
@@ -109,7 +109,7 @@ def _add_model_options(p, *, model_default="homogeneous", n_default=1) -> None:
 
 
 def _threads(args, dofs: int) -> None:
-    from cardiac_nlp.experiments.shear_fit import limit_threads
+    from cardiac_nlp.runtime.threads import limit_threads
     if args.threads is not None:
         limit_threads(args.threads)
     elif dofs < 5000:
@@ -130,7 +130,7 @@ def _expected_dofs(args) -> int:
 
 def forward_handler(args, ctx) -> dict:
     import numpy as np
-    from cardiac_nlp.experiments.shear import make_shear_model, parse_mode
+    from cardiac_nlp.experiments.shear.model import make_shear_model, parse_mode
 
     mode = args.mode.upper()
     parse_mode(mode)
@@ -156,8 +156,8 @@ def synthetic_handler(args, ctx) -> dict:
     import os
 
     import numpy as np
-    from cardiac_nlp.experiments.shear import MODES, make_shear_model, parse_mode
-    from cardiac_nlp.experiments.shear_fit import synthetic_data, synthetic_shear_grid
+    from cardiac_nlp.experiments.shear.model import MODES, make_shear_model, parse_mode
+    from cardiac_nlp.experiments.shear.synthetic import synthetic_data, synthetic_shear_grid
 
     base = _params(args.params, args.law)
     if not (math.isfinite(args.scale) and args.scale > 0):
@@ -227,7 +227,7 @@ def _levels(args) -> list:
         return levels
     if args.model == "homogeneous":
         return ["homogeneous"]
-    from cardiac_nlp.experiments.shear_fit import CONTINUATION_LEVELS
+    from cardiac_nlp.experiments.shear.fit import CONTINUATION_LEVELS
     levels = [lv for lv in CONTINUATION_LEVELS if lv == "homogeneous" or lv <= args.n]
     if args.n not in levels:
         levels.append(args.n)
@@ -256,18 +256,18 @@ def _data_fingerprint(data) -> str:
 
 
 def fit_handler(args, ctx) -> dict:
-    import numpy as np
-    from cardiac_nlp.experiments import shear_fit as sf
+    from cardiac_nlp.experiments.shear import figures
+    from cardiac_nlp.experiments.shear import fit as sf
+    from cardiac_nlp.experiments.shear.identifiability import identifiability
+    from cardiac_nlp.experiments.shear.problem import ShearFitProblem
+    from cardiac_nlp.nlp.result import FitResult, jsonable
+    from cardiac_nlp.reports.tables import write_csv
     from cardiac_nlp.runtime.checkpoint import Checkpoint, atomic_write_json
 
     # ---- validate everything before an output folder exists
     init = _params(args.init, args.law, field="init")
     data = _data(args.data, args.gauss)
     if args.space == "full":
-        import importlib.util
-        if importlib.util.find_spec("cardiac_nlp.nlp.shear_fullspace") is None:
-            raise InputError("full space not available (cardiac_nlp.nlp.shear_fullspace is not installed)",
-                             field="space", fix="use --space reduced")
         if args.multistart or args.continuation:
             raise InputError("--multistart/--continuation run in the reduced space only", field="space",
                              fix="drop --space full")
@@ -278,7 +278,7 @@ def fit_handler(args, ctx) -> dict:
     levels = _levels(args) if args.continuation else None
     fit_opts = _fit_options(args)
     _threads(args, _expected_dofs(args))
-    problem = sf.ShearFitProblem(data, args.model, args.n, args.law, gauss=args.gauss, upper=args.upper,
+    problem = ShearFitProblem(data, args.model, args.n, args.law, gauss=args.gauss, upper=args.upper,
                                  model_options=_model_options(args))
     eps_rel = problem.eps_rel()
     settings = run_settings(args, exclude=("threads",))
@@ -293,15 +293,16 @@ def fit_handler(args, ctx) -> dict:
             log.info("mesh continuation over %s", levels)
 
             def on_level(name, res):
-                log.info("level %s: I = %.6g mN (%d evaluations, status %s)", name, res.I_mN, res.evaluations,
-                         res.ipopt_status)
+                log.info("level %s: I = %.6g mN (%d evaluations, status %s)", name, sf.misfit_mN(res),
+                         res.evaluations, res.status)
 
             cont_runs = sf.mesh_continuation(problem, init, levels, fit_options=fit_opts, checkpoint=ckpt,
                                              progress=ctx.progress, on_level=on_level)
-            rows = [{"level": name, "dofs": r.extra.get("dofs", 0), "I_mN": r.I_mN, "evaluations": r.evaluations,
-                     "gradient_evaluations": r.gradient_evaluations, "iterations": r.iterations,
-                     "ipopt_status": r.ipopt_status, "wall_s": r.wall_s, **r.params} for name, r in cont_runs]
-            sf.write_csv(out / "continuation.csv", rows)
+            rows = [{"level": name, "dofs": r.counts.get("dofs", 0), "I_mN": sf.misfit_mN(r),
+                     "evaluations": r.evaluations, "gradient_evaluations": r.gradient_evaluations,
+                     "iterations": r.iterations, "ipopt_status": r.status, "wall_s": r.wall_s, **r.params}
+                    for name, r in cont_runs]
+            write_csv(out / "continuation.csv", rows)
             summary["continuation"] = rows
         ms = None
         if args.multistart:
@@ -311,63 +312,66 @@ def fit_handler(args, ctx) -> dict:
                                upper=args.upper or sf.MULTISTART_UPPER_BOUND, fit_options=fit_opts,
                                checkpoint=ckpt, workers=args.workers, scheduler=args.scheduler,
                                progress=ctx.progress, threads=args.threads or 1)
-            ms_rows = [{"start": k, "I_mN": r["I_mN"], "success": r["success"], "status": r["ipopt_status"],
+            ms_rows = [{"start": k, "I_mN": r["I_mN"], "success": r["success"], "status": r["status"],
                         "evaluations": r["evaluations"], "iterations": r["iterations"],
                         **{f"start_{n}": v for n, v in zip(problem.param_names, r["start"])},
                         **(r["params"] or {})} for k, r in enumerate(ms.runs)]
-            sf.write_csv(out / "multistart.csv", ms_rows)
+            write_csv(out / "multistart.csv", ms_rows)
             summary["multistart"] = ms.summary()
             summary["multistart"]["total_evaluations"] = int(sum(r["evaluations"] for r in ms.runs))
         if cont_runs is None and ms is None:
             if "fit" in ckpt:
-                final = sf.FitResult.from_dict(ckpt.load("fit"))
+                final = FitResult.from_dict(ckpt.load("fit"))
             else:
                 final = sf.fit(problem, init, **fit_opts)
                 ckpt.save("fit", final.to_dict())
         elif ms is not None and ms.best is not None and (
-                cont_runs is None or ms.best["I_mN"] < cont_runs[-1][1].I_mN):
+                cont_runs is None or ms.best["I_mN"] < sf.misfit_mN(cont_runs[-1][1])):
             best = ms.best
-            final = sf.FitResult(params=best["params"], I_mN=best["I_mN"], evaluations=best["evaluations"],
-                                 gradient_evaluations=best["gradient_evaluations"],
-                                 ipopt_status=best["ipopt_status"], status_message=best["message"],
-                                 success=best["success"], iterations=best["iterations"], wall_s=best["wall_s"],
-                                 optimizer=args.optimizer, extra={"source": f"multistart start {ms.best_index}"})
+            final = FitResult(params=best["params"], objective=best["I_mN"] ** 2, status=best["status"],
+                              message=best["message"], success=best["success"], iterations=best["iterations"],
+                              evaluations=best["evaluations"], gradient_evaluations=best["gradient_evaluations"],
+                              wall_s=best["wall_s"], optimizer=args.optimizer,
+                              settings={"source": f"multistart start {ms.best_index}"})
         elif cont_runs is not None:
             final = cont_runs[-1][1]
         else:
             raise InputError("every multi-start failed", field="multistart", fix="try more starts or a lower --p-max")
         if cont_runs is not None and ms is not None and ms.best is not None:
-            ref = cont_runs[-1][1].I_mN
+            ref = sf.misfit_mN(cont_runs[-1][1])
             summary["multistart_vs_continuation"] = {
                 "continuation_I_mN": ref, "multistart_best_I_mN": ms.best["I_mN"],
                 "relative_difference": (ms.best["I_mN"] - ref) / ref}
         m_final = problem.param_vector(final.params)
         # ---- figures, identifiability
-        rows = sf.stress_strain_rows(problem, m_final)
-        sf.write_csv(out / "stress_strain.csv", rows)
-        sf.plot_stress_strain(rows, out / "stress_strain.png",
-                              title=f"{problem.label}, law {problem.law}: I = {final.I_mN:.4g} mN")
-        ident = sf.identifiability(problem, m_final)
-        atomic_write_json(out / "identifiability.json", sf._jsonable(ident))
-        sf.plot_correlation(ident, out / "correlation.png", title=f"correlation at the optimum ({problem.label})")
+        I_final = sf.misfit_mN(final)
+        rows = figures.stress_strain_rows(problem, m_final)
+        write_csv(out / "stress_strain.csv", rows)
+        figures.plot_stress_strain(rows, out / "stress_strain.png",
+                                   title=f"{problem.label}, law {problem.law}: I = {I_final:.4g} mN")
+        ident = identifiability(problem, m_final)
+        atomic_write_json(out / "identifiability.json", jsonable(ident))
+        figures.plot_correlation(ident, out / "correlation.png",
+                                 title=f"correlation at the optimum ({problem.label})")
         if ms is not None:
-            sf.plot_multistart(ms.minima.tolist(), out / "multistart.png",
-                               reference=cont_runs[-1][1].I_mN if cont_runs else None,
-                               title=f"multi-start, {problem.label}: {len(ms.runs)} starts, seed {args.seed}")
-        result = {"params": final.params, "I_mN": final.I_mN, "evaluations": final.evaluations,
-                  "gradient_evaluations": final.gradient_evaluations, "ipopt_status": final.ipopt_status,
-                  "status_message": final.status_message, "success": final.success,
+            figures.plot_multistart(ms.minima.tolist(), out / "multistart.png",
+                                    reference=sf.misfit_mN(cont_runs[-1][1]) if cont_runs else None,
+                                    title=f"multi-start, {problem.label}: {len(ms.runs)} starts, seed {args.seed}")
+        result = {"params": final.params, "I_mN": I_final, "evaluations": final.evaluations,
+                  "gradient_evaluations": final.gradient_evaluations, "ipopt_status": final.status,
+                  "status_message": final.message, "success": final.success,
                   "iterations": final.iterations, "wall_s": final.wall_s, "eps_rel": eps_rel,
                   "model": problem.label, "dofs": problem.dofs, "law": problem.law, "gauss": problem.gauss,
                   "optimizer": final.optimizer or args.optimizer, "space": args.space,
-                  "active_bounds": final.active_bounds, "multipliers": final.multipliers,
+                  "active_bounds": final.active_bounds,
+                  "multipliers": {k: final.multipliers.get(k, {}) for k in ("lower", "upper")},
                   "data": data.source, "init": init, **summary,
                   "identifiability": {k: ident[k] for k in ("standard_errors", "relative_standard_errors",
                                                             "strong_correlations", "at_bounds", "residual_sd_mN",
                                                             "condition_number")},
                   "sloppiest_direction": ident["sloppy_directions"][0] if ident["sloppy_directions"] else None,
                   "history": final.history}
-        atomic_write_json(out / "result.json", sf._jsonable(result))
+        atomic_write_json(out / "result.json", jsonable(result))
     result = {k: v for k, v in result.items() if k != "history"}
     result["out"] = str(args.out)
     return result
@@ -378,17 +382,17 @@ def fit_handler(args, ctx) -> dict:
 # ----------------------------------------------------------------------------------------------------------
 
 def taylor_handler(args, ctx) -> dict:
-    from cardiac_nlp.experiments import shear_fit as sf
+    from cardiac_nlp.experiments.shear.problem import ShearFitProblem, taylor_check
 
     data = _data(args.data)
     params = _params(args.params, args.law)
     if not (args.h0 > 0 and math.isfinite(args.h0)):
         raise InputError(f"--h0 must be positive, got {args.h0:g}", field="h0")
     _threads(args, _expected_dofs(args))
-    problem = sf.ShearFitProblem(data, args.model, args.n, args.law, gauss=args.gauss,
+    problem = ShearFitProblem(data, args.model, args.n, args.law, gauss=args.gauss,
                                  model_options=_model_options(args))
     per = args.per_parameter or args.model == "homogeneous"  # per-parameter tests are cheap without a PDE
-    res = sf.taylor_check(problem, params, seed=args.seed, h0=args.h0, steps=args.steps, per_parameter=per)
+    res = taylor_check(problem, params, seed=args.seed, h0=args.h0, steps=args.steps, per_parameter=per)
     out = {"rates": res["rates"], "min_rate": res["min_rate"], "passed": bool(res["min_rate"] >= 1.9),
            "remainders": res["remainders"], "h": res["h"], "rates_0": res["rates_0"],
            "model": problem.label, "dofs": problem.dofs, "law": problem.law, "gauss": problem.gauss,

@@ -35,8 +35,8 @@ Rules:
   fail.  Write outputs through ``ctx.output_dir(...)`` so a failure leaves no partial output folder.
 * Every option of a leaf command is automatically available to ``cardiac-nlp run`` problem files
   (``--gauss-points 40`` <-> ``gauss-points = 40``), so keep option names stable and give them a ``type``.
-* A module in :data:`COMMAND_MODULES` that does not exist yet is skipped silently; one that fails to
-  import shows up as "(unavailable: ...)" and exits 1 with the import error when invoked.
+* A module in :data:`COMMAND_MODULES` that fails to import shows up as "(unavailable: ...)" and exits 1
+  with the import error when invoked; the other commands keep working.
 
 Error policy and exit status
 ============================
@@ -198,12 +198,7 @@ def _load_commands(subparsers, module_names: list[str]) -> None:
         module_name = name if "." in name else f"{__package__}.{name}"
         try:
             module = importlib.import_module(module_name)
-        except ModuleNotFoundError as exc:
-            if exc.name == module_name:
-                continue  # not written yet
-            _register_unavailable(subparsers, module_name, exc)
-            continue
-        except Exception as exc:  # a broken plugin must not break the other commands
+        except Exception as exc:  # a broken command module must not break the other commands
             _register_unavailable(subparsers, module_name, exc)
             continue
         register = getattr(module, "register", None)

@@ -89,7 +89,6 @@ class MechanicsProblem:
         self.pressure = list(pressure)
         self.springs = list(springs)
         self.inputs: Inputs = {}
-        nv = mesh.n_vertices
         for name in model.field_names:
             if name not in fields:
                 raise InputError(f"missing value for '{name}'", field=name,

@@ -12,8 +12,7 @@ first appearance), g are the active constraint bodies in the orientation of Pyom
 variables and mutable Params are constants.  Evaluation goes through the expression templates of
 :mod:`cardiac_nlp.nlp.pyomo_templates`: no Python loop over constraints runs in any callback.
 
-The IPOPT driver lives in :mod:`cardiac_nlp.nlp.pyomo_ipopt`; ``solve_pyomo`` and ``BridgeResult`` are
-re-exported here lazily for convenience.
+The IPOPT driver of such a model lives in :mod:`cardiac_nlp.nlp.pyomo_ipopt`.
 """
 from __future__ import annotations
 
@@ -229,13 +228,4 @@ def _check_continuous(variables) -> None:
                          field="Var", fix="relax their domain to Reals or fix them")
 
 
-def __getattr__(name: str):
-    """Lazy re-export of the IPOPT driver (avoids an import cycle)."""
-    if name in ("solve_pyomo", "BridgeResult", "MUMPS_FE_OPTIONS"):
-        from cardiac_nlp.nlp import pyomo_ipopt
-
-        return getattr(pyomo_ipopt, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-__all__ = ["PyomoNLP", "solve_pyomo", "BridgeResult", "MUMPS_FE_OPTIONS"]
+__all__ = ["PyomoNLP"]

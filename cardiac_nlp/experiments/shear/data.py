@@ -42,7 +42,7 @@ MODES: tuple[str, ...] = ("FS", "FN", "SF", "SN", "NF", "NS")
 DEFAULT_FACE_AREA_MM2 = 9.0
 #: Name that :func:`load_shear_data` (and CLI options taking a shear file) resolve to the packaged data.
 BUILTIN_DOKOS = "builtin:dokos2002"
-BUILTIN_DOKOS_PATH = Path(__file__).resolve().parent.parent / "data" / "dokos2002_fig6_shear.csv"
+BUILTIN_DOKOS_PATH = Path(__file__).resolve().parents[2] / "data" / "dokos2002_fig6_shear.csv"
 
 _FORMATS_HINT = "the header must be 'mode,shear,stress_kPa', 'mode,shear,force_mN' or 'x,y,mode'"
 _MODES_HINT = "use one of " + ", ".join(MODES)

@@ -19,9 +19,9 @@ import weakref
 
 import numpy as np
 
-from ..fem.basis import p2_gradients
-from ..fem.quadrature import tri_rule
-from ..mesh.tetmesh import TET_FACES
+from ...fem.basis import p2_gradients
+from ...fem.quadrature import tri_rule
+from ...mesh.tetmesh import TET_FACES
 
 _CACHE: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 
@@ -134,7 +134,7 @@ def reaction_force_and_partials(pb, w, e, j: int, jacobian: bool, names):
     ``pb.input_vjp(w, e, names, full_rows=True)``, assembled over the cells touching the plate only (about
     1/N of the cube), which keeps the adjoint gradient cheap relative to a Newton iteration on fine cubes.
     """
-    from ..mechanics import forms
+    from ...mechanics import forms
     pc = _PLATES.get(pb)
     if pc is None or not np.array_equal(pc.e, e):
         pc = _PlateCells(pb, e)

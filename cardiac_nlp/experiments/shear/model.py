@@ -24,15 +24,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..errors import ConvergenceError, InputError
-from ..materials.constitutive import ConstitutiveModel
-from ..materials.kernels import kernels_for
-from ..materials.laws import get_law
-from ..mechanics.adjoint import adjoint_solve
-from ..mechanics.boundary import DirichletBC
-from ..mechanics.newton import ContinuationSolver, NewtonOptions
-from ..mechanics.problem import MechanicsProblem
-from ..mesh.box import box_mesh
+from ...errors import ConvergenceError, InputError
+from ...materials.constitutive import ConstitutiveModel
+from ...materials.kernels import kernels_for
+from ...materials.laws import get_law
+from ...mechanics.adjoint import adjoint_solve
+from ...mechanics.boundary import DirichletBC
+from ...mechanics.newton import ContinuationSolver, NewtonOptions
+from ...mechanics.problem import MechanicsProblem
+from ...mesh.box import box_mesh
 
 MODES = ("FS", "FN", "SF", "SN", "NF", "NS")
 AXIS = {"F": 0, "S": 1, "N": 2}
@@ -184,9 +184,9 @@ class FEShearModel(ShearModel):
         """Force and, if needed, its partial derivatives w.r.t. the state (all dofs) and the parameters."""
         if self.force_kind == "reaction":
             # e . R_full, K_full^T e, e . dR/dm assembled over the plate's cells only (same numbers, ~N x cheaper)
-            from .shear_surface import reaction_force_and_partials
+            from .surface import reaction_force_and_partials
             return reaction_force_and_partials(pb, w, e, j, jacobian, self.param_names)
-        from .shear_surface import surface_force_and_partials  # thesis eq. 2.16 without the pressure term
+        from .surface import surface_force_and_partials  # thesis eq. 2.16 without the pressure term
         return surface_force_and_partials(pb, w, j, jacobian, self.param_names, self.quadrature_degree)
 
 
