@@ -43,28 +43,11 @@ def _markers(text: str | None) -> dict | None:
 
 def _load(args):
     """(mesh aligned with the base at z = 0, fibres, segments, directions, info)."""
-    from cardiac_nlp.geometry.aha import aha_segments, align_to_base, local_directions, segment_volumes
-    from cardiac_nlp.geometry.fibres import rule_based_fibres
-    from cardiac_nlp.geometry.ventricle import prolate_ellipsoid
-    from cardiac_nlp.mesh.io import read_mesh
+    from cardiac_nlp.experiments.lv.model import load_geometry
 
-    markers = _markers(args.markers)
-    if args.mesh:
-        mesh = read_mesh(args.mesh, markers, required=("endo", "epi", "base"))
-        mesh = align_to_base(mesh)[0]
-        info = {"source": str(args.mesh)}
-    else:
-        lv = prolate_ellipsoid(args.geometry, args.size)
-        mesh = lv.mesh
-        if abs(lv.geometry.base_z) > 0:
-            mesh = align_to_base(mesh)[0]
-        info = {"source": mesh.source, "geometry": lv.geometry.as_dict()}
-    fib = rule_based_fibres(mesh, args.alpha_endo, args.alpha_epi)
-    seg = aha_segments(mesh)
-    crl = local_directions(mesh)
-    info.update({"n_vertices": mesh.n_vertices, "n_cells": mesh.n_cells, "wall_volume_mL": mesh.volume() / 1e3,
-                 "segment_volumes_mL": (segment_volumes(mesh, seg) / 1e3).tolist()})
-    return mesh, fib, seg, crl, info
+    g = load_geometry(args.mesh, markers=_markers(args.markers), geometry=args.geometry, size=args.size,
+                      alpha_endo=args.alpha_endo, alpha_epi=args.alpha_epi)
+    return g
 
 
 def mesh_handler(args, ctx) -> dict:
@@ -74,7 +57,8 @@ def mesh_handler(args, ctx) -> dict:
     from cardiac_nlp.mesh.io import write_fields
     from cardiac_nlp.runtime.checkpoint import atomic_write_json
 
-    mesh, fib, seg, crl, info = _load(args)
+    g = _load(args)
+    mesh, fib, seg, crl, info = g.mesh, g.fibres, g.segments, g.directions, dict(g.info)
     vol = CavityVolume(mesh, "endo", base_point=(0, 0, 0))
     info["cavity_volume_mL"] = vol.value_ml(np.zeros(vol.space.n_dofs))
     with ctx.output_dir(args.out, overwrite=args.overwrite) as out:
@@ -90,12 +74,10 @@ def mesh_handler(args, ctx) -> dict:
 def inflate_handler(args, ctx) -> dict:
     import numpy as np
 
+    from cardiac_nlp.experiments.lv.model import cavity_volume, lv_mechanics, segment_strains
     from cardiac_nlp.experiments.parameter_sets import get_parameter_set
-    from cardiac_nlp.materials.constitutive import ConstitutiveModel
     from cardiac_nlp.materials.laws import get_law
     from cardiac_nlp.mechanics.newton import ContinuationSolver
-    from cardiac_nlp.mechanics.observations import CavityVolume, RegionalStrain, lv_boundary_conditions
-    from cardiac_nlp.mechanics.problem import MechanicsProblem
     from cardiac_nlp.mesh.io import write_fields
     from cardiac_nlp.reports.mesh_figures import plot_deformed_mesh
     from cardiac_nlp.runtime.checkpoint import atomic_write_json
@@ -113,11 +95,11 @@ def inflate_handler(args, ctx) -> dict:
         raise InputError(f"--pressure must be a positive number of kPa, got {args.pressure}", field="pressure")
     if args.spring < 0:
         raise InputError("--spring must be >= 0 kPa/mm", field="spring")
-    mesh, fib, seg, crl, info = _load(args)
-    bcs = lv_boundary_conditions(spring=args.spring, pressure=0.0)
-    pb = MechanicsProblem(mesh, ConstitutiveModel(law, isochoric=True), params, fibres=fib, **bcs)
-    vol = CavityVolume(pb, "endo", base_point=(0, 0, 0))
-    strain = RegionalStrain(pb, seg, crl)
+    g = _load(args)
+    mesh, fib, seg, info = g.mesh, g.fibres, g.segments, dict(g.info)
+    pb = lv_mechanics(g, params, law=law.name, spring=args.spring, quadrature_degree=4)
+    vol = cavity_volume(pb)
+    strain = segment_strains(pb, g)
     solver = ContinuationSolver(pb, max_increment={"pressure:endo": args.pressure / args.steps})
     rows = [{"pressure_kPa": 0.0, "volume_mL": vol.value_ml(pb.zero_state())}]
     w = None
