@@ -37,7 +37,28 @@ class InputError(CardiacNLPError, ValueError):
 
 
 class MeshError(InputError):
-    """An invalid mesh (inverted/degenerate cells, missing markers, not tetrahedral)."""
+    """An invalid mesh (inverted/degenerate cells, missing markers, not tetrahedral).
+
+    ``remedy`` names the keyword of :func:`cardiac_nlp.mesh.io.read_mesh` that repairs the defect
+    (``"marker_names"`` or ``"fix_orientation"``; None when only the file can be fixed), so that a caller
+    exposing the keyword under another name -- the command line's ``--markers`` and ``--fix-orientation`` --
+    can state the fix in its own terms.
+    """
+
+    def __init__(self, problem: str, *, source: str | None = None, field: str | None = None,
+                 fix: str | None = None, remedy: str | None = None):
+        super().__init__(problem, source=source, field=field, fix=fix)
+        self.remedy = remedy
+
+
+class FolderInUseError(InputError):
+    """Another run holds the output folder (see :mod:`cardiac_nlp.runtime.folder_lock`); ``holder`` tells who:
+    a :class:`~cardiac_nlp.runtime.folder_lock.LockHolder` (pid, host, start time, command) or None."""
+
+    def __init__(self, problem: str, *, source: str | None = None, field: str | None = None,
+                 fix: str | None = None, holder=None):
+        super().__init__(problem, source=source, field=field, fix=fix)
+        self.holder = holder
 
 
 class SolverError(CardiacNLPError, RuntimeError):

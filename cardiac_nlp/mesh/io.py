@@ -10,12 +10,17 @@ which takes precedence.  Unused points (gmsh geometry points) are dropped, inver
 unless ``fix_orientation=True``, and facets are oriented outward.  ``required`` lists marker names that must
 tag at least one facet.
 
-Writing.  :func:`write_mesh` writes the tetrahedra and the marked triangles with a ``markers`` cell array (and
-``gmsh:physical``/``gmsh:geometrical`` for .msh, ASCII format 2.2, which holds no other data) plus the names;
-:func:`write_fields` writes fields for ParaView on the tetrahedra only: vertex arrays (n_vertices, ...),
-P2 displacements ((n_p2_nodes, 3), vertex values kept) or full Taylor-Hood states (displacement and
-pressure), fibre frames (n, 3, 3) split into ``<name>_f``, ``<name>_s``, ``<name>_n`` vectors, cell arrays
-(n_cells, ...) such as AHA segments.
+Writing.  Every file this module writes is a mesh :func:`read_mesh` reads back with its markers: the
+tetrahedra, the marked triangles and their tags in a ``markers`` cell array (``gmsh:physical`` and
+``gmsh:geometrical`` in .msh files, ASCII format 2.2, with the names as physical names), and the marker names
+(dimension 2 for facets, 3 for cell regions) in a VTU ``FieldData`` block or an XDMF ``Information`` element.
+:func:`write_mesh` writes the mesh with optional vertex and cell arrays; :func:`write_fields` writes fields for
+ParaView: vertex arrays (n_vertices, ...), P2 displacements ((n_p2_nodes, 3), vertex values kept) or full
+Taylor-Hood states (displacement and pressure), fibre frames (n, 3, 3) split into ``<name>_f``, ``<name>_s``,
+``<name>_n`` vectors, cell arrays (n_cells, ...) such as AHA segments.  A marked triangle carries the cell
+arrays' values of its tetrahedron, so colouring by a cell array looks the same on the surface; ParaView's
+Threshold on ``markers`` (or on the cell type) separates the surfaces from the volume.  Fields cannot be
+stored in .msh files (write the bare mesh there).
 """
 from __future__ import annotations
 
@@ -58,6 +63,10 @@ def _pick_key(cell_data: dict, block: int, marker_key: str | None, source: str):
         if np.asarray(v[block]).ndim == 1 and np.issubdtype(np.asarray(v[block]).dtype, np.integer):
             return k
     return None
+
+
+def _tag_list(tags) -> str:
+    return ", ".join(str(t) for t in sorted(tags)) or "none"
 
 
 def read_mesh(path, marker_names: Mapping[str, int] | None = None, *, fix_orientation: bool = False,
@@ -150,14 +159,16 @@ def read_mesh(path, marker_names: Mapping[str, int] | None = None, *, fix_orient
     mesh.validate()
     for k, v in (marker_names or {}).items():
         if int(v) not in present:
-            raise MeshError(f"marker '{k}' (tag {v}) tags no facet (tags present: "
-                            f"{', '.join(map(str, sorted(present))) or 'none'})", source=src,
-                            fix="check marker_names against the file's physical groups")
+            raise MeshError(f"marker '{k}' (tag {v}) tags no facet (facet tags in the file: "
+                            f"{_tag_list(present)})", source=src,
+                            fix="check marker_names against the file's facet tags", remedy="marker_names")
     for k in required:
         if k not in mesh.facet_names:
-            known = ", ".join(sorted(mesh.facet_names)) or "none"
-            raise MeshError(f"missing facet marker '{k}' (known: {known})", source=src,
-                            fix="name the physical groups or pass marker_names={'endo': tag, ...}")
+            known = ", ".join(f"{n}={t}" for n, t in sorted(mesh.facet_names.items())) or "none"
+            raise MeshError(f"missing facet marker '{k}' (named markers: {known}; facet tags in the file: "
+                            f"{_tag_list(present)})", source=src,
+                            fix="name the physical groups or pass marker_names={'endo': tag, ...}",
+                            remedy="marker_names")
         if mesh.facet_names[k] not in present:
             raise MeshError(f"facet marker '{k}' tags no facet", source=src, fix="check the mesh's markers")
     mesh.orient_facets()
@@ -192,25 +203,16 @@ def _inject_names(path: Path, ext: str, names: Mapping[str, tuple[int, int]]) ->
         tree.write(path)
 
 
-def _write(path: Path, points, cells, point_data, cell_data, names):
-    import meshio
-    ext = _ext(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    mm = meshio.Mesh(points, cells, point_data=point_data or {}, cell_data=cell_data or {},
-                     field_data={k: np.array([v[0], v[1]]) for k, v in names.items()} if ext == ".msh" else {})
-    if ext == ".msh":
-        meshio.write(str(path), mm, file_format="gmsh22", binary=False)
-    elif ext == ".vtu":
-        meshio.write(str(path), mm, file_format="vtu")
-    else:
-        meshio.write(str(path), mm, file_format="xdmf")
-    if ext != ".msh":
-        _inject_names(path, ext, names)
+#: cell-data names this module uses for the marker tags (a user array of the same name is refused)
+RESERVED_CELL_DATA = ("markers", "gmsh:physical", "gmsh:geometrical")
 
 
 def write_mesh(path, mesh: TetMesh, point_data: Mapping[str, np.ndarray] | None = None,
                cell_data: Mapping[str, np.ndarray] | None = None) -> Path:
-    """Write tetrahedra + marked triangles (markers and names preserved); ``cell_data`` per tetrahedron."""
+    """Write the tetrahedra and the marked triangles with their tags and names (see the module docstring),
+    plus vertex arrays ``point_data`` and per-tetrahedron arrays ``cell_data`` (.vtu and .xdmf only)."""
+    import meshio
+
     path = Path(path)
     ext = _ext(path)
     if ext == ".msh" and (point_data or cell_data):
@@ -218,6 +220,11 @@ def write_mesh(path, mesh: TetMesh, point_data: Mapping[str, np.ndarray] | None 
         raise MeshError("point/cell data cannot be stored in .msh files", source=str(path),
                         fix="write the mesh to .msh and the fields to .vtu or .xdmf (write_fields)")
     nf = len(mesh.facets)
+    owner = mesh.facet_cells()
+    if np.any(owner < 0):
+        k = int(np.flatnonzero(owner < 0)[0])
+        raise MeshError(f"marked facet {mesh.facets[k].tolist()} is no face of a tetrahedron", source=str(path),
+                        fix="mark boundary triangles of the volume mesh only")
     cm = mesh.cell_markers if mesh.cell_markers is not None else np.zeros(mesh.n_cells, np.int64)
     blocks = [("tetra", mesh.cells)] + ([("triangle", mesh.facets)] if nf else [])
     names = {k: (v, 2) for k, v in mesh.facet_names.items()}
@@ -231,18 +238,28 @@ def write_mesh(path, mesh: TetMesh, point_data: Mapping[str, np.ndarray] | None 
         cd["markers"] = [cm.astype(np.int64)] + ([mesh.facet_markers.astype(np.int64)] if nf else [])
     for k, v in (cell_data or {}).items():
         v = np.asarray(v)
-        if v.shape[0] != mesh.n_cells:
-            raise MeshError(f"cell data '{k}' has {v.shape[0]} rows for {mesh.n_cells} cells", source=str(path),
-                            fix="give one value per tetrahedron")
-        cd[k] = [v] + ([np.zeros((nf,) + v.shape[1:], dtype=v.dtype)] if nf else [])
+        if k in RESERVED_CELL_DATA:
+            raise MeshError(f"cell data may not be called '{k}' (it holds the marker tags)", source=str(path),
+                            fix="rename the array")
+        if v.ndim == 0 or v.shape[0] != mesh.n_cells:
+            raise MeshError(f"cell data '{k}' has {v.shape[0] if v.ndim else 0} rows for {mesh.n_cells} cells",
+                            source=str(path), fix="give one value per tetrahedron")
+        cd[k] = [v] + ([v[owner]] if nf else [])  # a facet shows the value of its cell
     pd = {}
     for k, v in (point_data or {}).items():
         v = np.asarray(v)
-        if v.shape[0] != mesh.n_vertices:
-            raise MeshError(f"point data '{k}' has {v.shape[0]} rows for {mesh.n_vertices} vertices",
-                            source=str(path), fix="give one value per vertex")
+        if v.ndim == 0 or v.shape[0] != mesh.n_vertices:
+            raise MeshError(f"point data '{k}' has {v.shape[0] if v.ndim else 0} rows for {mesh.n_vertices} "
+                            f"vertices", source=str(path), fix="give one value per vertex")
         pd[k] = v
-    _write(path, mesh.points, blocks, pd, cd, names)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    out = meshio.Mesh(mesh.points, blocks, point_data=pd, cell_data=cd,
+                      field_data={k: np.array([v[0], v[1]]) for k, v in names.items()} if ext == ".msh" else {})
+    if ext == ".msh":
+        meshio.write(str(path), out, file_format="gmsh22", binary=False)
+    else:
+        meshio.write(str(path), out, file_format="vtu" if ext == ".vtu" else "xdmf")
+        _inject_names(path, ext, names)
     return path
 
 
@@ -282,13 +299,14 @@ def _split_fields(mesh: TetMesh, fields: Mapping[str, np.ndarray]):
 
 
 def write_fields(path, mesh: TetMesh, fields: Mapping[str, np.ndarray]) -> Path:
-    """Write fields on the tetrahedra for ParaView (.vtu or .xdmf; see the module docstring)."""
+    """Write the mesh with its facet markers and ``fields`` for ParaView (.vtu or .xdmf; see the module
+    docstring); :func:`read_mesh` reads the mesh back."""
     path = Path(path)
-    _ext(path)
+    if _ext(path) == ".msh":
+        raise MeshError("fields cannot be stored in .msh files", source=str(path),
+                        fix="write fields to .vtu or .xdmf, and the bare mesh to .msh with write_mesh")
     pd, cd = _split_fields(mesh, fields)
-    cell_data = {k: [np.asarray(v)] for k, v in cd.items()}
-    _write(path, mesh.points, [("tetra", mesh.cells)], pd, cell_data, {})
-    return path
+    return write_mesh(path, mesh, point_data=pd, cell_data=cd)
 
 
 __all__ = ["read_mesh", "write_mesh", "write_fields"]

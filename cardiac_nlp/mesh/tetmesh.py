@@ -89,6 +89,18 @@ class TetMesh:
         _, inv, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
         return faces[counts[inv.reshape(-1)] == 1]
 
+    def facet_cells(self) -> np.ndarray:
+        """Index of the cell each marked facet bounds, shape (nf,); -1 for a facet of no cell."""
+        if self.facets.size == 0:
+            return np.zeros(0, dtype=np.int64)
+        faces = np.sort(self.cells[:, TET_FACES].reshape(-1, 3), axis=1)
+        keys = np.vstack([faces, np.sort(self.facets, axis=1)])
+        _, inv = np.unique(keys, axis=0, return_inverse=True)
+        inv = inv.reshape(-1)
+        owner = np.full(inv.max() + 1, -1, dtype=np.int64)
+        owner[inv[: len(faces)]] = np.arange(len(faces)) // 4
+        return owner[inv[len(faces):]]
+
     def orient_facets(self) -> None:
         """Reorder each marked facet so its right-hand normal points out of its cell."""
         if self.facets.size == 0:
@@ -124,7 +136,8 @@ class TetMesh:
         if inverted.size:
             raise MeshError(f"{inverted.size} inverted tetrahedra (first: cell {inverted[0]}, volume "
                             f"{vol[inverted[0]]:.3g} mm^3)", source=src,
-                            fix="re-mesh or swap two vertices of each inverted cell (use fix_orientation=True)")
+                            fix="re-mesh, or read it with fix_orientation=True to swap two vertices of each "
+                                "inverted cell", remedy="fix_orientation")
         degenerate = np.flatnonzero(np.abs(vol) <= min_quality * scale)
         if degenerate.size:
             raise MeshError(f"{degenerate.size} degenerate (zero-volume) tetrahedra (first: cell "

@@ -51,11 +51,13 @@ class LVGeometry:
 
 def load_geometry(mesh_file=None, *, markers: Mapping[str, int] | None = None, geometry: str = "human",
                   size: str | None = "small", resolution: tuple[int, int, int] | None = None,
-                  alpha_endo: float = 60.0, alpha_epi: float = -60.0) -> LVGeometry:
-    """The LV geometry: ``mesh_file`` (with facet markers, or ``markers`` = {"endo": tag, ...}) or a generated
-    ellipsoid (``geometry``, ``size`` preset or explicit ``resolution`` = (n_long, n_circ, n_trans))."""
+                  alpha_endo: float = 60.0, alpha_epi: float = -60.0,
+                  fix_orientation: bool = False) -> LVGeometry:
+    """The LV geometry: ``mesh_file`` (with facet markers, or ``markers`` = {"endo": tag, ...}; inverted cells
+    repaired when ``fix_orientation``) or a generated ellipsoid (``geometry``, ``size`` preset or explicit
+    ``resolution`` = (n_long, n_circ, n_trans))."""
     if mesh_file:
-        mesh = read_mesh(mesh_file, markers, required=("endo", "epi", "base"))
+        mesh = read_mesh(mesh_file, markers, required=("endo", "epi", "base"), fix_orientation=fix_orientation)
         mesh = align_to_base(mesh)[0]
         info = {"source": str(mesh_file)}
     else:
