@@ -2,7 +2,9 @@
 
 * ``lv mesh``    -- generate a truncated prolate-ellipsoid LV (presets) or import your own tetrahedral mesh
   with endo/epi/base facet markers; compute rule-based fibres (Laplace/LDRB), AHA-17 segments and the local
-  (c, r, l) directions; write VTU + XDMF for ParaView and a JSON summary.
+  (c, r, l) directions; write VTU + XDMF with the fields for ParaView, the bare mesh as gmsh .msh, and a JSON
+  summary.  Every mesh file carries the endo/epi/base facet markers, so ``--mesh lv/lv.msh`` (or .vtu, .xdmf)
+  reads it back, also after editing it in gmsh or ParaView.
 * ``lv inflate`` -- passive inflation with the thesis's boundary conditions (u_z = 0 on the base, basal
   springs, endocardial pressure; Paper II eq. 3.3): cavity volume (eq. 3.13) and AHA-segment strains
   (eq. 3.11) per pressure step, with the deformed mesh as VTU/XDMF and a figure.
@@ -12,7 +14,7 @@ from __future__ import annotations
 import json
 
 from cardiac_nlp.cli.context import add_output_options, positive_int
-from cardiac_nlp.errors import InputError
+from cardiac_nlp.errors import InputError, MeshError
 
 
 def _add_mesh_options(p) -> None:
@@ -21,6 +23,8 @@ def _add_mesh_options(p) -> None:
                                                   "markers; default: a generated ellipsoid")
     g.add_argument("--markers", metavar="endo=T,epi=T,base=T",
                    help="facet tags of an imported mesh when the file has no marker names")
+    g.add_argument("--fix-orientation", action="store_true",
+                   help="repair inverted tetrahedra of an imported mesh (swap two vertices of each)")
     g.add_argument("--geometry", default="human", help="generated geometry: human or land2015 (default human)")
     g.add_argument("--size", default="small", help="generated mesh size: small (~700 vertices), medium "
                                                    "(~2,700), large (~10,000) (default small)")
@@ -37,35 +41,57 @@ def _markers(text: str | None) -> dict | None:
         try:
             out[name.strip()] = int(tag)
         except ValueError:
-            raise InputError(f"bad marker '{item}'", field="markers", fix="write e.g. endo=30,epi=40,base=10") from None
+            raise InputError(f"bad marker '{item}'", field="markers",
+                             fix="write e.g. --markers endo=30,epi=40,base=10") from None
     return out
 
 
+#: the command line's wording of the mesh repairs that :func:`cardiac_nlp.mesh.io.read_mesh` takes as keywords
+CLI_REMEDIES = {
+    "marker_names": "name the facet groups in the file (gmsh physical names), or pass "
+                    "--markers endo=T,epi=T,base=T with the file's facet tags",
+    "fix_orientation": "re-mesh, or pass --fix-orientation to swap two vertices of each inverted cell",
+}
+
+
+def cli_mesh_error(exc: MeshError) -> MeshError:
+    """``exc`` with its fix in command-line terms (``--markers``, ``--fix-orientation``)."""
+    fix = CLI_REMEDIES.get(exc.remedy)
+    if fix is None:
+        return exc
+    return MeshError(exc.problem, source=exc.source, field=exc.field, fix=fix, remedy=exc.remedy)
+
+
 def _load(args):
-    """(mesh aligned with the base at z = 0, fibres, segments, directions, info)."""
+    """The LV geometry of the mesh options: mesh aligned with the base at z = 0, fibres, segments, directions."""
     from cardiac_nlp.experiments.lv.model import load_geometry
 
-    g = load_geometry(args.mesh, markers=_markers(args.markers), geometry=args.geometry, size=args.size,
-                      alpha_endo=args.alpha_endo, alpha_epi=args.alpha_epi)
-    return g
+    try:
+        return load_geometry(args.mesh, markers=_markers(args.markers), geometry=args.geometry, size=args.size,
+                             alpha_endo=args.alpha_endo, alpha_epi=args.alpha_epi,
+                             fix_orientation=args.fix_orientation)
+    except MeshError as exc:
+        raise cli_mesh_error(exc) from None
 
 
 def mesh_handler(args, ctx) -> dict:
     import numpy as np
 
     from cardiac_nlp.mechanics.observations import CavityVolume
-    from cardiac_nlp.mesh.io import write_fields
+    from cardiac_nlp.mesh.io import write_fields, write_mesh
     from cardiac_nlp.runtime.checkpoint import atomic_write_json
 
     g = _load(args)
     mesh, fib, seg, crl, info = g.mesh, g.fibres, g.segments, g.directions, dict(g.info)
     vol = CavityVolume(mesh, "endo", base_point=(0, 0, 0))
     info["cavity_volume_mL"] = vol.value_ml(np.zeros(vol.space.n_dofs))
+    info["facet_markers"] = dict(sorted(mesh.facet_names.items()))
     with ctx.output_dir(args.out, overwrite=args.overwrite) as out:
         fields = {"fibre": fib[:, 0], "sheet": fib[:, 1], "sheet_normal": fib[:, 2], "aha_segment": seg,
                   "circumferential": crl[:, 0], "radial": crl[:, 1], "longitudinal": crl[:, 2]}
         write_fields(out / "lv.vtu", mesh, fields)
         write_fields(out / "lv.xdmf", mesh, fields)
+        write_mesh(out / "lv.msh", mesh)
         atomic_write_json(out / "summary.json", info)
     info["out"] = str(args.out)
     return info
@@ -134,7 +160,8 @@ def register(subparsers) -> None:
     sub = p.add_subparsers(title="subcommands", metavar="SUBCOMMAND")
     m = sub.add_parser("mesh", help="generate or import an LV mesh with fibres and AHA segments",
                        description="Generate (or import) an LV mesh; write fibres, AHA-17 segments and (c, r, l) "
-                                   "directions to VTU/XDMF for ParaView, and a JSON summary.")
+                                   "directions to VTU/XDMF for ParaView, the mesh to gmsh .msh (all with the facet "
+                                   "markers, readable with --mesh), and a JSON summary.")
     _add_mesh_options(m)
     add_output_options(m)
     m.set_defaults(handler=mesh_handler)
