@@ -331,6 +331,7 @@ def run_problem(args: argparse.Namespace, ctx) -> dict:
         raise _usage_to_input_error(exc.message, target, source, command) from None
     ctx.logger.info("problem %s -> cardiac-nlp %s", source, " ".join(argv))
     ctx.argv = [*argv]
+    ctx.claim_command_output(sub_args)
     return sub_args.handler(sub_args, ctx)
 
 

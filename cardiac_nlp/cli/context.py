@@ -20,6 +20,15 @@ A handler is ``handler(args, ctx) -> dict`` (see :mod:`cardiac_nlp.cli.main`).  
   continues from it; otherwise it is deleted.  ``--resume`` on a finished folder re-opens a copy of it
   (its checkpoints make the rerun cheap) and swaps it in on success.
 
+  One run at a time: the folder and its hidden folder are guarded by an exclusive lock,
+  ``<parent>/.<name>.lock`` (:mod:`cardiac_nlp.runtime.folder_lock`; it records pid, host, start time and
+  command line).  A second run on the same folder -- with ``--overwrite`` or ``--resume`` too -- fails with
+  :class:`~cardiac_nlp.errors.FolderInUseError` (exit 2, one line naming the other run); the lock of a
+  killed run is stale and the next run takes it over with a warning.  For a command declared with
+  :func:`add_output_options` the CLI takes the lock of ``--out`` and checks the folder before the handler
+  starts (:meth:`RunContext.claim_output`), so a clash is reported at once, before any work; ``output_dir``
+  then holds that lock, and otherwise takes its own for the block.
+
 Shared option groups keep the commands consistent: :func:`add_output_options` (``--out``, ``--overwrite``,
 ``--resume``) and :func:`add_parallel_options` (``--workers``, ``--scheduler``); :func:`run_settings` gives
 the settings that determine a run's results (for the checkpoint fingerprint).
@@ -36,6 +45,7 @@ from pathlib import Path
 from typing import Any
 
 from cardiac_nlp.errors import InputError
+from cardiac_nlp.runtime.folder_lock import FolderLock
 
 LOGGER_NAME = "cardiac_nlp"
 LOG_FILENAME = "run.log"
@@ -110,10 +120,8 @@ class OutputStaging:
 
     def __init__(self, target: str | os.PathLike, *, overwrite: bool = False, resume: bool = False,
                  logger: logging.Logger | None = None, file_log_level: int = logging.INFO,
-                 header: str | None = None):
-        if target is None or str(target).strip() == "":
-            raise InputError("no output folder given", field="out", fix="pass --out FOLDER")
-        self.target = Path(os.path.abspath(os.fspath(target)))
+                 header: str | None = None, lock: FolderLock | None = None):
+        self.target = output_target(target)
         self.staging = self.target.parent / f".{self.target.name}.partial"
         self.overwrite = overwrite
         self.resume = resume
@@ -123,6 +131,9 @@ class OutputStaging:
         self._header = header
         self._file_handler: logging.FileHandler | None = None
         self._created_parents: list[Path] = []
+        #: the folder's lock: held by the caller when given (it releases it), else taken here for the block
+        self._lock = lock
+        self._own_lock = lock is None
 
     # -- entering -------------------------------------------------------------------------------------------
 
@@ -146,44 +157,53 @@ class OutputStaging:
             raise InputError(f"refusing to overwrite a folder that is not a cardiac-nlp output (no "
                              f"{LOG_FILENAME})", source=where, field="out", fix="choose another --out")
 
-    def _make_parents(self) -> None:
-        missing = []
-        parent = self.target.parent
-        while not parent.exists():
-            missing.append(parent)
-            parent = parent.parent
-        for folder in reversed(missing):
-            try:
-                folder.mkdir()
-            except OSError as exc:
-                raise InputError(f"cannot create the folder ({exc.strerror})", source=str(folder),
-                                 field="out", fix="choose a writable --out") from None
-            self._created_parents.append(folder)
-
     def __enter__(self) -> Path:
         from cardiac_nlp.runtime.checkpoint import has_checkpoint
 
-        self._check_target()
-        self._make_parents()
+        self._created_parents = make_parents(self.target)
         try:
+            if self._own_lock:
+                self._lock = FolderLock(self.target, command=self._header)
+            self._lock.acquire()
+            self._check_target()
+            note = None
             if self.resume and self.staging.is_dir() and has_checkpoint(self.staging):
-                self._logger.info("resuming from the partial results in %s", self.staging)
+                note = f"resuming from the partial results in {self.staging}"
             else:
                 if self.staging.exists():
                     shutil.rmtree(self.staging)
                 if self.resume and self.target.is_dir():
-                    self._logger.info("resuming from the finished results in %s", self.target)
+                    note = f"resuming from the finished results in {self.target}"
                     shutil.copytree(self.target, self.staging, symlinks=True)
                 else:
                     if self.resume:
-                        self._logger.info("nothing to resume in %s; starting afresh", self.target)
+                        note = f"nothing to resume in {self.target}; starting afresh"
                     self.staging.mkdir()
             self._attach_log()
+            if note:
+                self._logger.info(note)
         except PermissionError as exc:
-            self._remove_created_parents()
+            self._leave_unpublished()
             raise InputError(f"permission denied ({exc.filename})", source=str(self.target), field="out",
                              fix="choose a writable --out") from None
+        except BaseException:
+            self._leave_unpublished()
+            raise
+        stale, self._lock.taken_over = self._lock.taken_over, None  # reported once, here
+        if stale is not None:
+            self._logger.warning("took over the output folder %s from a run that is no longer running (%s)",
+                                 self.target, stale.describe())
         return self.staging
+
+    def _leave_unpublished(self) -> None:
+        """Undo a failed entry: drop an own lock and the parent folders created for the output."""
+        self._release_own_lock()
+        remove_parents(self._created_parents)
+
+    def _release_own_lock(self) -> None:
+        if self._own_lock and self._lock is not None:
+            self._lock.release()
+            self._lock = None
 
     def _attach_log(self) -> None:
         handler = logging.FileHandler(self.staging / LOG_FILENAME, mode="a", encoding="utf-8")
@@ -214,20 +234,24 @@ class OutputStaging:
     def __exit__(self, exc_type, exc, tb) -> bool:
         from cardiac_nlp.runtime.checkpoint import fsync_dir, has_checkpoint
 
-        if exc_type is None:
-            self._log_to_file(logging.INFO, "finished")
+        try:
+            if exc_type is None:
+                self._log_to_file(logging.INFO, "finished")
+                self._detach_log()
+                self._publish()
+                fsync_dir(self.target.parent)
+                return False
+            self._log_to_file(logging.ERROR, f"failed: {exc_type.__name__}: {exc}")
             self._detach_log()
-            self._publish()
-            fsync_dir(self.target.parent)
+            if has_checkpoint(self.staging):
+                self.kept = True
+            else:
+                shutil.rmtree(self.staging, ignore_errors=True)
+                self._release_own_lock()  # the lock file sits in the parent folder
+                remove_parents(self._created_parents)
             return False
-        self._log_to_file(logging.ERROR, f"failed: {exc_type.__name__}: {exc}")
-        self._detach_log()
-        if has_checkpoint(self.staging):
-            self.kept = True
-        else:
-            shutil.rmtree(self.staging, ignore_errors=True)
-            self._remove_created_parents()
-        return False
+        finally:
+            self._release_own_lock()
 
     def _publish(self) -> None:
         if self.target.exists():
@@ -242,13 +266,43 @@ class OutputStaging:
         else:
             os.replace(self.staging, self.target)
 
-    def _remove_created_parents(self) -> None:
-        for folder in reversed(self._created_parents):
-            try:
-                folder.rmdir()
-            except OSError:
-                break
-        self._created_parents.clear()
+
+def output_target(path: str | os.PathLike | None) -> Path:
+    """The absolute path of an output folder (InputError when none is given)."""
+    if path is None or str(path).strip() == "":
+        raise InputError("no output folder given", field="out", fix="pass --out FOLDER")
+    return Path(os.path.abspath(os.fspath(path)))
+
+
+def make_parents(target: Path) -> list[Path]:
+    """Create the missing parent folders of ``target``; returns them, outermost first."""
+    missing = []
+    parent = target.parent
+    while not parent.exists():
+        missing.append(parent)
+        parent = parent.parent
+    created: list[Path] = []
+    for folder in reversed(missing):
+        try:
+            folder.mkdir()
+        except FileExistsError:
+            continue
+        except OSError as exc:
+            remove_parents(created)
+            raise InputError(f"cannot create the folder ({exc.strerror})", source=str(folder), field="out",
+                             fix="choose a writable --out") from None
+        created.append(folder)
+    return created
+
+
+def remove_parents(created: list[Path]) -> None:
+    """Remove the folders :func:`make_parents` created, innermost first, as long as they are empty."""
+    for folder in reversed(created):
+        try:
+            folder.rmdir()
+        except OSError:
+            break
+    created.clear()
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -269,6 +323,8 @@ class RunContext:
         self.logger = logger or logging.getLogger(LOGGER_NAME)
         #: Output stagings opened by the handler, in order (the CLI reads ``kept`` to print resume hints).
         self.stagings: list[OutputStaging] = []
+        #: Output folders locked for the whole run: target -> (lock, parent folders created for it)
+        self._claims: dict[Path, tuple[FolderLock, list[Path]]] = {}
 
     @classmethod
     def from_args(cls, args: argparse.Namespace, argv: list[str] | None = None) -> "RunContext":
@@ -306,15 +362,62 @@ class RunContext:
         tqdm_kwargs.setdefault("dynamic_ncols", True)
         return tqdm(iterable, desc=desc, disable=not self.progress_enabled, **tqdm_kwargs)
 
+    @property
+    def command_line(self) -> str | None:
+        """``cardiac-nlp <argv>`` of this run (recorded in ``run.log`` and in the folder lock)."""
+        return "cardiac-nlp " + " ".join(self.argv) if self.argv else None
+
     def output_dir(self, path: str | os.PathLike, overwrite: bool = False,
                    resume: bool = False) -> OutputStaging:
-        """A staging context manager for the output folder ``path`` (writes ``run.log`` inside it)."""
+        """A staging context manager for the output folder ``path`` (writes ``run.log`` inside it).
+
+        It holds the folder's lock while it is open -- the lock :meth:`claim_output` took when the command
+        started, or else its own."""
         file_level = logging.DEBUG if self.log_level == "debug" else logging.INFO
-        header = "cardiac-nlp " + " ".join(self.argv) if self.argv else None
+        claim = self._claims.get(output_target(path))
         staging = OutputStaging(path, overwrite=overwrite, resume=resume, logger=self.logger,
-                                file_log_level=file_level, header=header)
+                                file_log_level=file_level, header=self.command_line,
+                                lock=claim[0] if claim else None)
         self.stagings.append(staging)
         return staging
+
+    def claim_output(self, path: str | os.PathLike, *, overwrite: bool = False, resume: bool = False) -> None:
+        """Lock the output folder ``path`` for this run now and check that it can be written (exists, partial
+        results), so that a clash with another run or an existing folder is reported before any work.
+        :meth:`output_dir` on the same path uses this lock; :meth:`close` releases it."""
+        target = output_target(path)
+        if target in self._claims:
+            return
+        created = make_parents(target)
+        lock = FolderLock(target, command=self.command_line)
+        try:
+            lock.acquire()
+            OutputStaging(target, overwrite=overwrite, resume=resume)._check_target()
+        except BaseException:
+            lock.release()
+            remove_parents(created)
+            raise
+        self._claims[target] = (lock, created)
+
+    def claim_command_output(self, args: argparse.Namespace) -> None:
+        """:meth:`claim_output` of the ``--out`` folder of a command declared with :func:`add_output_options`
+        (``cardiac_nlp.cli.main`` calls it before the handler)."""
+        if not getattr(args, "_output_folder", False):
+            return
+        out = getattr(args, "out", None)
+        if out is None or str(out).strip() == "":
+            return  # the handler reports the missing folder
+        self.claim_output(out, overwrite=bool(getattr(args, "overwrite", False)),
+                          resume=bool(getattr(args, "resume", False)))
+
+    def close(self) -> None:
+        """Release the claimed output folders (and remove the parent folders created for an output that was
+        never written)."""
+        while self._claims:
+            target, (lock, created) = self._claims.popitem()
+            lock.release()
+            if not target.exists():
+                remove_parents(created)
 
     @property
     def kept_partial_dirs(self) -> list[Path]:
@@ -348,6 +451,7 @@ def add_output_options(parser: argparse.ArgumentParser, *, default: str | None =
                       help="replace an existing output folder (only after the new run succeeds)")
     mode.add_argument("--resume", action="store_true",
                       help="continue an interrupted run from its checkpoints (same settings required)")
+    parser.set_defaults(_output_folder=True)  # the CLI locks --out before the handler runs
 
 
 def add_parallel_options(parser: argparse.ArgumentParser) -> None:

@@ -31,8 +31,11 @@ Rules:
   is diverted to stderr while the handler runs); otherwise a short human summary is printed
   (``key: value`` lines; a list of dicts becomes a table).  Handlers must not print results themselves.
 * Errors: raise :class:`~cardiac_nlp.errors.InputError` for every user mistake (its message is one line
-  naming the source, the field and the fix) and :class:`~cardiac_nlp.errors.SolverError` when numerics
-  fail.  Write outputs through ``ctx.output_dir(...)`` so a failure leaves no partial output folder.
+  naming the source, the field and the fix, in command-line terms: options, not keyword arguments) and
+  :class:`~cardiac_nlp.errors.SolverError` when numerics fail.  Write outputs through
+  ``ctx.output_dir(...)`` so a failure leaves no partial output folder.  The ``--out`` folder of a command
+  with :func:`~cardiac_nlp.cli.context.add_output_options` is locked for the whole run before the handler
+  starts (a second run on it exits 2 at once).
 * Every option of a leaf command is automatically available to ``cardiac-nlp run`` problem files
   (``--gauss-points 40`` <-> ``gauss-points = 40``), so keep option names stable and give them a ``type``.
 * A module in :data:`COMMAND_MODULES` that fails to import shows up as "(unavailable: ...)" and exits 1
@@ -94,7 +97,8 @@ examples:
 output:
   Results go to the folder given by --out.  It appears only when the run succeeds (work happens in a
   hidden .NAME.partial folder next to it); an interrupted run keeps its finished units there and
-  continues with --resume.  Each output folder holds a run.log.
+  continues with --resume.  Each output folder holds a run.log.  One run at a time per folder: a second
+  run on the same --out exits 2 at once, naming the first (pid, host, start time).
 
 exit status:
   0 success, 1 internal error (rerun with --debug), 2 bad input or usage, 3 solver failure,
@@ -397,6 +401,7 @@ def _resume_hint(ctx: RunContext) -> str:
 def run_handler(handler, args: argparse.Namespace, ctx: RunContext) -> int:
     """Call ``handler(args, ctx)``, print its result and map exceptions to exit codes."""
     try:
+        ctx.claim_command_output(args)
         diverted = _stdout_diverted_to_stderr() if ctx.json else contextlib.nullcontext()
         with diverted:
             result = handler(args, ctx)
@@ -435,6 +440,8 @@ def run_handler(handler, args: argparse.Namespace, ctx: RunContext) -> int:
         hint = "" if ctx.debug else " (rerun with --debug for the traceback)"
         _error_line(f"internal error: {type(exc).__name__}: {exc}{_resume_hint(ctx)}{hint}")
         return EXIT_INTERNAL
+    finally:
+        ctx.close()
 
 
 def parse_command_line(parser: argparse.ArgumentParser, argv: list[str]) -> argparse.Namespace:
