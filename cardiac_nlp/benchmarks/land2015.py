@@ -10,9 +10,8 @@ z = 0 (n = -e_z) it pushes the beam upwards, and the reference solutions put the
 Meshes are (10 k) x k x k boxes of 6 tetrahedra each (k = 1, 2, 3, 4 ...); the pressure is applied by load
 continuation (:class:`~cardiac_nlp.mechanics.newton.ContinuationSolver`, halving on failure).
 
-Problems 2 and 3 (the LV ellipsoid) belong to :mod:`cardiac_nlp.benchmarks.land2015_ventricle` (written
-separately) exposing ``run_problem2(**kw)`` and ``run_problem3(**kw)``; :func:`run_land2015` dispatches to
-it when it is present.
+Problems 2 and 3 (the LV ellipsoid) are in :mod:`cardiac_nlp.benchmarks.land2015_ventricle`
+(``run_problem2(**kw)``, ``run_problem3(**kw)``); :func:`run_land2015` dispatches to them.
 """
 from __future__ import annotations
 

@@ -7,12 +7,36 @@ and 3 (LV ellipsoid) pass through the dict of :mod:`cardiac_nlp.benchmarks.land2
 """
 from __future__ import annotations
 
-from cardiac_nlp.cli.cmd_verify import int_list
+import argparse
+
+from cardiac_nlp.cli.context import positive_int
+from cardiac_nlp.errors import InputError
+
+
+def level_list(text: str) -> list[int]:
+    """argparse ``type``: comma-separated refinement levels >= 0 ("0,1,2")."""
+    try:
+        values = [int(v) for v in text.replace(" ", "").split(",") if v]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers like 1,2,3, got {text!r}") from None
+    if not values or min(values) < 0:
+        raise argparse.ArgumentTypeError(f"expected levels >= 0 like 1,2,3, got {text!r}")
+    return values
 
 
 def benchmark_land2015(args, ctx) -> dict:
     from cardiac_nlp.benchmarks.land2015 import run_land2015
+    from cardiac_nlp.geometry.ventricle import LAND_LEVELS
 
+    levels = args.refine or []
+    if args.problem == 1 and min(levels, default=1) < 1:
+        raise InputError(f"problem 1 has no mesh level {min(levels)}", field="refine",
+                         fix="give --refine K >= 1 ((10K) x K x K boxes), e.g. --refine 1,2,3")
+    bad = [k for k in levels if args.problem != 1 and k not in LAND_LEVELS]
+    if bad:
+        raise InputError(f"problem {args.problem} has no ellipsoid level {bad[0]}", field="refine",
+                         fix=f"give --refine levels from {min(LAND_LEVELS)} to {max(LAND_LEVELS)}, "
+                             "e.g. --refine 0,1,2")
     kw = {}
     if args.problem == 1:
         kw["increments"] = args.increments
@@ -32,9 +56,10 @@ def register(subparsers) -> None:
                                       "ellipsoid inflation to 10 kPa and active contraction (reference apex "
                                       "positions in the paper).")
     land.add_argument("--problem", type=int, choices=[1, 2, 3], default=1, help="problem number (default 1)")
-    land.add_argument("--refine", type=int_list, default=None, metavar="K1,K2,...",
-                      help="mesh levels; problem 1: (10k) x k x k boxes (default 1); several levels give a "
-                           "refinement study")
-    land.add_argument("--increments", type=int, default=4, metavar="M",
+    land.add_argument("--refine", type=level_list, default=None, metavar="K1,K2,...",
+                      help="mesh levels; problem 1: (10k) x k x k boxes, k >= 1 (default 1); problems 2 and 3: "
+                           "ellipsoid levels 0-4, from 134 to 8,701 vertices (default 0); several levels give "
+                           "a refinement study")
+    land.add_argument("--increments", type=positive_int, default=4, metavar="M",
                       help="problem 1: load increments of the pressure continuation (default 4)")
     land.set_defaults(handler=benchmark_land2015)
