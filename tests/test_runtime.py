@@ -58,6 +58,14 @@ def test_atomic_write_keeps_old_content_when_the_rename_fails(tmp_path, monkeypa
     assert sorted(p.name for p in tmp_path.iterdir()) == ["result.json"]  # no temp file left
 
 
+@pytest.mark.skipif(sys.platform == "win32", reason="POSIX permissions")
+def test_atomic_writes_get_the_permissions_of_a_plain_write(tmp_path):
+    plain = tmp_path / "plain.txt"
+    plain.write_text("x")
+    atomic_write_json(tmp_path / "result.json", {"a": 1})
+    assert (tmp_path / "result.json").stat().st_mode & 0o777 == plain.stat().st_mode & 0o777
+
+
 def test_atomic_write_text_creates_parents_and_replaces(tmp_path):
     target = tmp_path / "a" / "b.txt"
     atomic_write_text(target, "one")
