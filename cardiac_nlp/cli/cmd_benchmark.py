@@ -7,21 +7,14 @@ and 3 (LV ellipsoid) pass through the dict of :mod:`cardiac_nlp.benchmarks.land2
 """
 from __future__ import annotations
 
-import argparse
-
+from cardiac_nlp.cli.cmd_verify import int_list
 from cardiac_nlp.cli.context import positive_int
 from cardiac_nlp.errors import InputError
 
 
 def level_list(text: str) -> list[int]:
     """argparse ``type``: comma-separated refinement levels >= 0 ("0,1,2")."""
-    try:
-        values = [int(v) for v in text.replace(" ", "").split(",") if v]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated integers like 1,2,3, got {text!r}") from None
-    if not values or min(values) < 0:
-        raise argparse.ArgumentTypeError(f"expected levels >= 0 like 1,2,3, got {text!r}")
-    return values
+    return int_list(text, minimum=0)
 
 
 def benchmark_land2015(args, ctx) -> dict:

@@ -11,14 +11,15 @@ from __future__ import annotations
 import argparse
 
 
-def int_list(text: str) -> list[int]:
-    """argparse ``type``: comma-separated positive integers ("2,4,8")."""
+def int_list(text: str, minimum: int = 1) -> list[int]:
+    """argparse ``type``: comma-separated integers >= ``minimum`` ("2,4,8"; positive by default)."""
     try:
         values = [int(v) for v in text.replace(" ", "").split(",") if v]
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected comma-separated integers like 2,4,8, got {text!r}") from None
-    if not values or min(values) < 1:
-        raise argparse.ArgumentTypeError(f"expected positive integers like 2,4,8, got {text!r}")
+    if not values or min(values) < minimum:
+        what = "positive integers" if minimum == 1 else f"integers >= {minimum}"
+        raise argparse.ArgumentTypeError(f"expected {what} like 2,4,8, got {text!r}")
     return values
 
 

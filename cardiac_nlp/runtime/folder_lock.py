@@ -50,13 +50,13 @@ def _process_start(pid: int) -> str | None:
 
 
 def _alive(pid: int) -> bool:
+    if os.name == "nt":  # os.kill would terminate the process there: assume it is alive
+        return True
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
-    except PermissionError:
-        return True
-    except OSError:
+    except OSError:  # e.g. PermissionError: it exists, as another user's process
         return True
     return True
 
@@ -221,11 +221,18 @@ class FolderLock:
         self.taken_over = holder
 
     def _own(self, fd: int, previous: LockHolder | None) -> None:
-        self.holder = LockHolder.this_process(self.command)
-        os.ftruncate(fd, 0)
-        os.lseek(fd, 0, os.SEEK_SET)
-        os.write(fd, self.holder.dumps().encode("utf-8"))
-        os.fsync(fd)
+        """Record this process as the holder in the locked file ``fd``."""
+        holder = LockHolder.this_process(self.command)
+        try:
+            os.ftruncate(fd, 0)
+            os.lseek(fd, 0, os.SEEK_SET)
+            os.write(fd, holder.dumps().encode("utf-8"))
+            os.fsync(fd)
+        except OSError:
+            os.unlink(self.path)
+            os.close(fd)
+            raise
+        self.holder = holder
         self._fd = fd
         if previous is not None:
             self.taken_over = previous
