@@ -92,6 +92,31 @@ def test_a_mesh_saved_again_by_gmsh_reads_back(tmp_path, coarse):
     np.testing.assert_allclose(back.volume(), coarse.mesh.volume(), rtol=1e-12)
 
 
+def test_a_mesh_moved_and_saved_again_by_vtk_reads_back(tmp_path, coarse):
+    """ParaView's reader and writer (VTK's XML, compressed appended data) keep the markers and their names;
+    the moved mesh is aligned again to the same geometry."""
+    vtk = pytest.importorskip("vtk")
+    path = _write_like_the_commands(tmp_path / "lv.vtu", coarse)
+    reader = vtk.vtkXMLUnstructuredGridReader()
+    reader.SetFileName(str(path))
+    reader.Update()
+    move = vtk.vtkTransform()
+    move.Translate(5.0, -3.0, 2.0)
+    move.RotateX(20.0)
+    moved = vtk.vtkTransformFilter()
+    moved.SetTransform(move)
+    moved.SetInputData(reader.GetOutput())
+    moved.Update()
+    writer = vtk.vtkXMLUnstructuredGridWriter()
+    writer.SetFileName(str(tmp_path / "edited.vtu"))
+    writer.SetInputData(moved.GetOutput())
+    assert writer.Write() == 1
+    g = load_geometry(tmp_path / "edited.vtu")
+    assert g.mesh.facet_names == coarse.mesh.facet_names
+    np.testing.assert_allclose(g.mesh.points, coarse.mesh.points, atol=1e-10)
+    np.testing.assert_array_equal(g.segments, coarse.segments)
+
+
 def _cli(argv, capsys):
     code = main(argv)
     out, err = capsys.readouterr()
