@@ -8,7 +8,6 @@ provably still running while the second one starts, and no test depends on timin
 from __future__ import annotations
 
 import errno
-import json
 import os
 import signal
 import socket
@@ -21,7 +20,7 @@ from pathlib import Path
 import pytest
 
 import cardiac_nlp
-from cardiac_nlp.errors import FolderInUseError
+from cardiac_nlp.errors import FolderInUseError, InputError
 from cardiac_nlp.runtime import folder_lock
 from cardiac_nlp.runtime.folder_lock import FolderLock, LockHolder, lock_path
 
@@ -199,7 +198,8 @@ def test_lock_file_records_the_holder_and_is_removed_on_release(tmp_path):
         holder = LockHolder.parse(lock.path.read_text())
         assert (holder.pid, holder.host, holder.command) == (os.getpid(), socket.gethostname(),
                                                              "cardiac-nlp demo --out out")
-        assert " ago: cardiac-nlp demo" in holder.describe() and holder.describe().startswith(f"pid {os.getpid()} on host ")
+        text = holder.describe()
+        assert text.startswith(f"pid {os.getpid()} on host ") and " ago: cardiac-nlp demo --out out" in text
         with pytest.raises(FolderInUseError) as err:
             FolderLock(tmp_path / "out").acquire()  # a second lock, even in the same process
         assert err.value.holder == holder
@@ -246,11 +246,11 @@ def test_a_recycled_pid_does_not_keep_a_stale_lock_alive(tmp_path):
     assert recycled.is_gone()
 
 
-def test_an_unwritable_parent_is_a_clean_input_error(tmp_path):
+def test_a_lock_beside_a_file_is_a_clean_input_error(tmp_path):
     blocker = tmp_path / "file"
     blocker.write_text("")
-    with pytest.raises(Exception) as err:
+    with pytest.raises(InputError) as err:
         FolderLock(blocker / "out").acquire()
-    assert "cannot create the lock file" in str(err.value) and "choose a writable --out" in str(err.value)
-    assert json.dumps(str(err.value))  # one line
-    assert "\n" not in str(err.value)
+    message = str(err.value)
+    assert message.startswith(f"{blocker / 'out'}: field 'out': cannot create the lock file .out.lock (")
+    assert message.endswith("-- fix: choose a writable --out") and "\n" not in message

@@ -196,7 +196,8 @@ class OutputStaging:
         return self.staging
 
     def _leave_unpublished(self) -> None:
-        """Undo a failed entry: drop an own lock and the parent folders created for the output."""
+        """Undo a failed entry: detach run.log, drop an own lock and the parent folders created for the output."""
+        self._detach_log()
         self._release_own_lock()
         remove_parents(self._created_parents)
 
