@@ -190,6 +190,20 @@ def test_a_real_command_is_refused_while_another_process_holds_its_folder(tmp_pa
     assert list(tmp_path.iterdir()) == []
 
 
+def test_a_problem_file_run_takes_the_lock_of_its_out_before_the_command_starts(tmp_path, monkeypatch, capfd):
+    from cardiac_nlp.cli.main import main
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "job.toml").write_text('command = "lv mesh"\nout = "lv"\n')
+    with FolderLock(tmp_path / "lv", command="cardiac-nlp lv mesh --out lv"):
+        code = main(["run", "job.toml"])
+        out, err = capfd.readouterr()
+        assert code == 2 and out == ""
+        assert _one_line(err).startswith(f"cardiac-nlp: error: {tmp_path / 'lv'}: field 'out': another run is "
+                                         f"using this output folder (pid {os.getpid()} on host ")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["job.toml"]
+
+
 # -- the lock itself --------------------------------------------------------------------------------------
 
 def test_lock_file_records_the_holder_and_is_removed_on_release(tmp_path):
