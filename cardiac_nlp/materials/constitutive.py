@@ -60,7 +60,8 @@ class ConstitutiveModel:
 
     @property
     def key(self) -> str:
-        return f"{self.law.name}-iso{int(self.isochoric)}-as{int(self.active_strain)}-at{int(self.active_stress)}"
+        law = "".join(c if c.isalnum() or c == "-" else "_" for c in self.law.name)  # a C identifier in kernels
+        return f"{law}-iso{int(self.isochoric)}-as{int(self.active_strain)}-at{int(self.active_stress)}"
 
     def energy(self, F, f, s, n, fields: dict):
         """Strain energy density per reference volume (without the p (J-1) term)."""

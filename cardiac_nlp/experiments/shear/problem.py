@@ -9,7 +9,9 @@ It holds
 * ``model`` -- a :class:`~cardiac_nlp.experiments.shear.model.ShearModel` (homogeneous or FE N x N x N) with
   ``model_kind``, ``n``, ``law``, ``param_names``;
 * ``gauss`` G and ``points[mode] = (c_k, w_k, t_data_k)``: the G-point Gauss-Legendre rule on
-  ``[0, C^{ij}]`` and the linearly interpolated data there (thesis eq. 2.15);
+  ``[0, C^{ij}]`` and the linearly interpolated data there (thesis eq. 2.15); with ``sampling="data"`` the
+  measured points themselves with unit weights instead (ordinary least squares, each measurement counted
+  once: the likelihood of independent measurement errors used by :mod:`cardiac_nlp.discovery`);
 * ``controls`` with the bounds ``lower``/``upper`` of the physical parameters (thesis: 0.01 for FE models, 60
   for multi-start; 1e-4 for the homogeneous model, whose energy needs b > 0);
 * ``reference`` -- typical parameter magnitudes (for the ``ref`` scaling of the optimiser's variables).
@@ -44,6 +46,8 @@ from .model import make_shear_model
 DEFAULT_GAUSS = 40
 FE_LOWER_BOUND = 0.01
 HOM_LOWER_BOUND = 1e-4
+#: where the misfit samples model and data: the Gauss rule of eq. 2.15, or the measured points
+SAMPLINGS = ("gauss", "data")
 
 
 @dataclass
@@ -91,7 +95,7 @@ class ShearFitProblem(ReducedFunctional):
     def __init__(self, data: ShearData, model_kind: str = "homogeneous", n: int = 1, law: str = "ho", *,
                  gauss: int = DEFAULT_GAUSS, lower=None, upper=None, reference=None,
                  model_options: Mapping | None = None, modes: Sequence[str] | None = None,
-                 eager_gradient: bool = True):
+                 eager_gradient: bool = True, sampling: str = "gauss"):
         if isinstance(gauss, bool) or not isinstance(gauss, (int, np.integer)) or gauss < 1:
             raise InputError(f"the number of Gauss points must be a positive integer, got {gauss!r}",
                              field="gauss", fix="the thesis uses 40")
@@ -112,7 +116,14 @@ class ShearFitProblem(ReducedFunctional):
         for m in self.modes:
             if m not in data.modes:
                 raise InputError(f"mode {m} is not in the data (present: {', '.join(data.modes)})", field="modes")
-        self.points = {m: data.gauss_points(m, self.gauss) for m in self.modes}
+        if sampling not in SAMPLINGS:
+            raise InputError(f"unknown sampling '{sampling}'", field="sampling", fix=f"use {' or '.join(SAMPLINGS)}")
+        self.sampling = sampling
+        if sampling == "gauss":
+            self.points = {m: data.gauss_points(m, self.gauss) for m in self.modes}
+        else:
+            self.points = {m: (np.asarray(data.curves[m].shear, float), np.ones(data.curves[m].shear.size),
+                               np.asarray(data.curves[m].force_mN, float)) for m in self.modes}
         default_lower = FE_LOWER_BOUND if model_kind == "fe" else HOM_LOWER_BOUND
         lo = self._bound(default_lower if lower is None else lower, "lower")
         hi = self._bound(np.inf if upper is None else upper, "upper")
@@ -153,7 +164,7 @@ class ShearFitProblem(ReducedFunctional):
                 "model": self.model_kind, "n": self.n, "law": self.law, "gauss": self.gauss,
                 "lower": self.lower.tolist(), "upper": [u if math.isfinite(u) else None for u in self.upper],
                 "reference": self.reference.tolist(), "model_options": dict(self.model_options),
-                "modes": list(self.modes)}
+                "modes": list(self.modes), "sampling": self.sampling}
 
     @classmethod
     def from_spec(cls, spec: Mapping) -> "ShearFitProblem":
@@ -162,20 +173,21 @@ class ShearFitProblem(ReducedFunctional):
         upper = [np.inf if u is None else u for u in spec["upper"]]
         return cls(data, spec["model"], max(int(spec["n"]), 1), spec["law"], gauss=int(spec["gauss"]),
                    lower=spec["lower"], upper=upper, reference=spec["reference"],
-                   model_options=spec.get("model_options"), modes=spec.get("modes"))
+                   model_options=spec.get("model_options"), modes=spec.get("modes"),
+                   sampling=spec.get("sampling", "gauss"))
 
     def with_model(self, model_kind: str, n: int = 1, **kw) -> "ShearFitProblem":
         """The same data, law, G on another model (bounds default to that model's)."""
         return ShearFitProblem(self.data, model_kind, n, self.law, gauss=kw.pop("gauss", self.gauss),
                                reference=self.reference, model_options=kw.pop("model_options", self.model_options),
-                               modes=self.modes, **kw)
+                               modes=self.modes, sampling=kw.pop("sampling", self.sampling), **kw)
 
     def with_data(self, data: ShearData) -> "ShearFitProblem":
         """The same model, G, bounds and options on other data."""
         return ShearFitProblem(data, self.model_kind, max(self.n, 1), self.law, gauss=self.gauss,
                                lower=self.lower, upper=self.upper, reference=self.reference,
                                model_options=self.model_options, modes=self.modes,
-                               eager_gradient=self.eager_gradient)
+                               eager_gradient=self.eager_gradient, sampling=self.sampling)
 
     @property
     def label(self) -> str:
@@ -214,8 +226,8 @@ class ShearFitProblem(ReducedFunctional):
         evaluations are cached (figures, identifiability and the optimiser ask for the same point).
         """
         m = self.param_vector(params)
-        if not np.all(np.isfinite(m)) or np.any(m <= 0):
-            raise ConvergenceError(f"parameters outside the admissible set (m > 0): {m.tolist()}")
+        if not self.model.law.admissible(m):
+            raise ConvergenceError(f"parameters outside the admissible set of the {self.law} law: {m.tolist()}")
         key = m.tobytes()
         hit = self._misfits.get(key)
         if hit is not None and (hit.jacobians is not None or not jacobian):
