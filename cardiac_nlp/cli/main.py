@@ -71,7 +71,8 @@ from cardiac_nlp.errors import CardiacNLPError, InputError, SolverError
 PROG = "cardiac-nlp"
 
 #: Command modules of ``cardiac_nlp.cli``, imported in this order (their commands are listed in this order).
-COMMAND_MODULES = ["cmd_verify", "cmd_benchmark", "cmd_shear", "cmd_lv", "cmd_run", "cmd_demo", "cmd_data"]
+COMMAND_MODULES = ["cmd_verify", "cmd_benchmark", "cmd_shear", "cmd_lv", "cmd_discover", "cmd_run", "cmd_demo",
+                   "cmd_data"]
 
 EXIT_OK, EXIT_INTERNAL, EXIT_INPUT, EXIT_SOLVER, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
 

@@ -196,10 +196,21 @@ class DiscoveryResult:
             "rounds": [r.to_dict(self.problem) for r in self.rounds], "seconds": self.seconds})
 
 
-def _refit(problem: DiscoveryProblem, fit: Fit, score: Score, alpha_level: float) -> Refit:
+def _checkpointed_fit(problem: DiscoveryProblem, model, start, checkpoint, unit: str) -> Fit:
+    """``problem.fit``; with a checkpoint the optimum is stored, and a resumed run refits from it."""
+    if checkpoint is not None and unit in checkpoint:
+        return problem.fit(model, start=checkpoint.load(unit))
+    f = problem.fit(model, start=start)
+    if checkpoint is not None:
+        checkpoint.save(unit, jsonable(f.params))
+    return f
+
+
+def _refit(problem: DiscoveryProblem, fit: Fit, score: Score, alpha_level: float, checkpoint=None,
+           unit: str = "") -> Refit:
     c = score.candidate
     try:
-        f1 = problem.fit(problem.extend(fit.model, c), start=problem.start(fit, score))
+        f1 = _checkpointed_fit(problem, problem.extend(fit.model, c), problem.start(fit, score), checkpoint, unit)
     except ConvergenceError as exc:
         return Refit(c, None, None, math.inf, math.inf, False, f"refit failed: {exc}")
     res = fit.residuals
@@ -213,9 +224,14 @@ def _refit(problem: DiscoveryProblem, fit: Fit, score: Score, alpha_level: float
 
 
 def discover(problem: DiscoveryProblem, *, alpha: float = 0.01, max_steps: int = 4, confirm: int = 3,
-             collinearity: float = 0.99, start_model=None,
+             collinearity: float = 0.99, start_model=None, checkpoint=None,
              progress: Callable[[str], None] | None = None) -> DiscoveryResult:
-    """Run the loop of the module docstring on ``problem``; ``alpha`` is the family-wise level of each test."""
+    """Run the loop of the module docstring on ``problem``; ``alpha`` is the family-wise level of each test.
+
+    ``checkpoint`` (a :class:`~cardiac_nlp.runtime.checkpoint.Checkpoint`) stores every fit's optimum as
+    it finishes; a resumed run refits from the stored optima (a few iterations each) and so takes the same
+    path to the same result.
+    """
     if not (0 < alpha < 1):
         raise InputError(f"the significance level must be in (0, 1), got {alpha!r}", field="alpha")
     if max_steps < 0 or confirm < 1:
@@ -223,7 +239,7 @@ def discover(problem: DiscoveryProblem, *, alpha: float = 0.01, max_steps: int =
     say = progress or (lambda msg: log.info(msg))
     started = time.perf_counter()
     model = problem.initial_model() if start_model is None else start_model
-    fit = problem.fit(model)
+    fit = _checkpointed_fit(problem, model, None, checkpoint, "fit-start")
     say(f"start: {fit.label}, misfit {fit.misfit:.6g} {problem.units}^2")
     rounds: list[Round] = []
     for index in range(max_steps + 1):
@@ -250,7 +266,8 @@ def discover(problem: DiscoveryProblem, *, alpha: float = 0.01, max_steps: int =
                 if t not in chosen:
                     chosen.append(t)
         level = significance_level(alpha, len(cands))
-        refits = [_refit(problem, fit, s, level) for s in chosen]
+        refits = [_refit(problem, fit, s, level, checkpoint, f"refit-{index}-{s.name.replace(':', '_')}")
+                  for s in chosen]
         for r in refits:
             say(f"  refit +{r.candidate.name}: "
                 + (r.message if r.fit is None else f"misfit {r.fit.misfit:.6g}, p = {r.test.p_value:.3g}, {r.message}"))

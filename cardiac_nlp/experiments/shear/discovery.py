@@ -15,7 +15,7 @@ one adjoint solve per state gives d force / d all 17 parameters) prices every ca
 ordinary least squares over the measured points (``sampling="data"`` of
 :class:`~cardiac_nlp.experiments.shear.problem.ShearFitProblem`: each measurement counted once, the
 likelihood of independent errors); the thesis's eq. 2.15 misfit I (mN, G Gauss points) is reported beside
-it.  Regions of the residual maps: mode x shear range (thirds of each mode's range).
+it.  Regions of the residual maps: mode x shear range (:data:`RANGES`: thirds of each mode's range).
 
 Compressibility is in the catalogue for completeness, and the report shows it as unseen: with the
 incompressible formulation (J = 1 enforced, the law evaluated on C-bar) its column is zero.
@@ -46,6 +46,8 @@ FULL_LAW = "ho-ti+s+fs+n+fn+sn+i2+vol"
 #: exponents held while an amplitude is scored at 0: Holzapfel & Ogden 2009 where the term is theirs
 NOMINAL_EXPONENTS = {"b": 8.023, "b_f": 16.026, "b_s": 11.120, "b_fs": 11.436, "b_n": 10.0, "b_fn": 10.0,
                      "b_sn": 10.0, "b_2": 10.0}
+#: shear ranges of the residual maps: thirds of each mode's measured range
+RANGES = ("low shear", "mid shear", "high shear")
 #: noise models of the likelihood (see :class:`ShearDiscovery`)
 NOISE_MODELS = ("absolute", "relative")
 #: relative weights 1 / max(|t|, floor)^2 with floor = this fraction of the mode's largest force
@@ -265,10 +267,9 @@ class ShearDiscovery(DiscoveryProblem):
             c = self.problem.points[md][0]
             top = float(c[-1]) if c.size else 1.0
             third = np.minimum((3 * c / top).astype(int), 2) if top > 0 else np.zeros(c.size, int)
-            edges = [0, top / 3, 2 * top / 3, top]
             values.append(ev.residuals[md])
             modes += [md] * c.size
-            ranges += [f"{['low', 'mid', 'high'][k]} ({edges[k]:.2f}-{edges[k + 1]:.2f})" for k in third]
+            ranges += [RANGES[k] for k in third]
             seq += [md] * c.size
         weights = np.concatenate([self.problem.points[md][1] for md in self.problem.modes])
         return Residuals(np.concatenate(values), weights, {"mode": np.array(modes), "range": np.array(ranges)},
