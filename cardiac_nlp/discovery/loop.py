@@ -15,8 +15,10 @@ Every round of :func:`discover`
    their collinearity groups), and tests each refit against the current fit: the likelihood-ratio (F) test
    of the nested models at the Bonferroni level, and BIC, so that the extra parameters must pay for
    themselves;
-4. adds the accepted refit with the smallest misfit.  Accepted refits whose misfits differ by less than
-   the noise can explain (a chi-square_1 quantile of sigma^2) are reported as an ambiguous group.
+4. adds the accepted refit with the smallest misfit.  Accepted refits whose misfits differ from it by less
+   than the noise can explain (the 95 % chi-square_1 quantile of sigma^2) and that are collinear with it,
+   or no longer significant in the next round, are alternatives the data cannot tell apart: the step names
+   them (``ambiguous_with``) instead of presenting the winner as the only explanation.
 
 It stops when no candidate is significant, no refit is accepted, or after ``max_steps`` additions.
 """
@@ -223,6 +225,22 @@ def _refit(problem: DiscoveryProblem, fit: Fit, score: Score, alpha_level: float
     return Refit(c, f1, test, ic1["bic"], ic1["aic"], accepted, msg)
 
 
+def _resolve_ties(rounds: list[Round]) -> None:
+    """A refit as good as the added one (within the noise) is an alternative the data cannot tell apart when
+    it is collinear with it or no longer significant once the winner is in; if it stays significant it is a
+    second real effect (added later), not an alternative."""
+    for r, nxt in zip(rounds, rounds[1:] + [None]):
+        tied = r.info.get("tied", [])
+        if not tied:
+            continue
+        later = {s.name: s for s in nxt.scores} if nxt is not None and nxt.scores else None
+        for name in tied:
+            if name in r.ambiguous:
+                continue
+            if later is None or (name in later and not later[name].significant):
+                r.ambiguous.append(name)
+
+
 def discover(problem: DiscoveryProblem, *, alpha: float = 0.01, max_steps: int = 4, confirm: int = 3,
              collinearity: float = 0.99, start_model=None, checkpoint=None,
              progress: Callable[[str], None] | None = None) -> DiscoveryResult:
@@ -281,12 +299,14 @@ def discover(problem: DiscoveryProblem, *, alpha: float = 0.01, max_steps: int =
         sigma = fit.residuals.sigma if fit.residuals.sigma is not None else \
             noise_estimate(best.fit.misfit, best.fit.residuals.n_effective, best.fit.n_params)
         tie = stats.chi2.ppf(0.95, 1) * sigma ** 2
-        ambiguous = [r.candidate.name for r in accepted[1:] if r.fit.misfit - best.fit.misfit < tie]
-        rounds.append(Round(index, fit, analysis, scores, refits, best, ambiguous,
-                            {"tie_tolerance": tie}, time.perf_counter() - t0))
+        tied = [r.candidate.name for r in accepted[1:] if r.fit.misfit - best.fit.misfit < tie]
+        group = set(next(s for s in scores if s.name == best.candidate.name).group)
+        rounds.append(Round(index, fit, analysis, scores, refits, best, [n for n in tied if n in group],
+                            {"tie_tolerance": tie, "tied": tied}, time.perf_counter() - t0))
         say(f"  added {best.candidate.name}: misfit {fit.misfit:.6g} -> {best.fit.misfit:.6g}"
-            + (f" (indistinguishable from {', '.join(ambiguous)})" if ambiguous else ""))
+            + (f" (refits of {', '.join(tied)} within the noise)" if tied else ""))
         fit = best.fit
+    _resolve_ties(rounds)
     final_analysis = analyse(fit.residuals, fit.n_params, by=problem.region_by, alpha=alpha)
     settings = {"alpha": alpha, "max_steps": max_steps, "confirm": confirm, "collinearity": collinearity}
     return DiscoveryResult(problem, rounds, fit, final_analysis, settings, time.perf_counter() - started)

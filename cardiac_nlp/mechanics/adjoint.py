@@ -4,7 +4,8 @@ For a state w(q) with R_F(w, q) = 0 and a quantity t(w, q), the total derivative
 
     dt/dq = dt/dq|_w - lam^T dR_F/dq,   K_FF^T lam = dt/dw_F,
 
-with K_FF the tangent at the converged state.  The transposed system is solved with Newton's last
+with K_FF the tangent at the converged state; :func:`tangent_solve` gives the forward sensitivities
+dw_F/dq = -K_FF^-1 dR_F/dq instead, when there are fewer inputs than observations.  The transposed system is solved with Newton's last
 factorisation (one step before convergence) as a preconditioner: a few refinement sweeps make it exact for
 K(w*) without another factorisation (:func:`~.linear_solver.solve_with_refinement`).
 """
@@ -32,6 +33,26 @@ def adjoint_solve(problem: MechanicsProblem, result: NewtonResult, rhs_free: np.
     fac = factorize(K, symmetric=problem.symmetric_tangent)
     result.factorization = fac
     return fac.solve_transpose(rhs_free)
+
+
+def tangent_solve(problem: MechanicsProblem, result: NewtonResult, rhs_free: np.ndarray) -> np.ndarray:
+    """x with K_FF(w*) x = rhs (rhs (n_free,) or (n_free, m)): forward sensitivities dw_F/dq = -K_FF^-1 dR_F/dq.
+
+    The counterpart of :func:`adjoint_solve` for few inputs and many observations (one solve per input
+    direction instead of one per observation), with the same reuse of Newton's last factorisation.
+    """
+    K = getattr(result, "tangent", None)
+    if K is None:
+        _, K = problem.residual_and_tangent(result.w)
+    fac = result.factorization
+    if fac is not None:
+        try:
+            return solve_with_refinement(K, fac, rhs_free)[0]
+        except SolverError:
+            pass
+    fac = factorize(K, symmetric=problem.symmetric_tangent)
+    result.factorization = fac
+    return fac.solve(rhs_free)
 
 
 def total_derivative(problem: MechanicsProblem, result: NewtonResult, dt_dw_full: np.ndarray,
