@@ -299,3 +299,15 @@ def test_discover_bad_input_exits_2(tmp_path, capsys, argv, message):
     err = capsys.readouterr().err
     assert message in err and "Traceback" not in err
     assert not (tmp_path / "x").exists()
+
+
+@pytest.mark.slow
+def test_fe_cube_orthotropic_data_fitted_transversely_isotropic_names_sheet_terms():
+    shears = np.linspace(0.0, 0.4, 9)[1:]
+    data = synthetic_data(make_shear_model("fe", 1, "ho"), HO2009, shears=shears)
+    res = discover(ShearDiscovery(data, "fe", 1, "ho-ti"))
+    assert set(res.added) == {"sheet", "fibre-sheet"}
+    assert res.steps()[0]["relative_drop"] >= 0.7
+    assert res.final.misfit <= 1e-8 * res.initial.misfit
+    for k, v in HO2009.items():
+        assert res.final.params[k] == pytest.approx(v, rel=1e-4), k

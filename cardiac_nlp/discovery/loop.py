@@ -220,8 +220,10 @@ def _refit(problem: DiscoveryProblem, fit: Fit, score: Score, alpha_level: float
     test = nested_test(fit.misfit, f1.misfit, res.n_effective, f1.n_params, f1.n_params - fit.n_params, sigma)
     ic0 = information_criteria(fit.misfit, res.n_effective, fit.n_params, sigma)
     ic1 = information_criteria(f1.misfit, res.n_effective, f1.n_params, sigma)
-    accepted = bool(test.p_value < alpha_level and ic1["bic"] < ic0["bic"])
-    msg = "accepted" if accepted else ("not significant" if test.p_value >= alpha_level else "BIC does not improve")
+    real = fit.misfit - f1.misfit > res.floor
+    accepted = bool(real and test.p_value < alpha_level and ic1["bic"] < ic0["bic"])
+    msg = "accepted" if accepted else ("below round-off" if not real else
+                                       "not significant" if test.p_value >= alpha_level else "BIC does not improve")
     return Refit(c, f1, test, ic1["bic"], ic1["aic"], accepted, msg)
 
 

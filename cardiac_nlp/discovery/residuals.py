@@ -34,6 +34,7 @@ class Residuals:
     sigma: float | None = None  # known noise level (units of values), or None
     units: str = ""
     n_effective: float | None = None  # independent measurements (default: the number of entries)
+    floor: float = 0.0  # misfit of round-off size (e.g. 1e-20 sum w d^2): changes below it explain nothing
 
     def __post_init__(self):
         self.values = np.asarray(self.values, float).reshape(-1)
@@ -65,7 +66,7 @@ class Residuals:
         frac = float(np.sum(mask)) / self.values.size
         return Residuals(self.values[mask], self.weights[mask], {k: v[mask] for k, v in self.labels.items()},
                          None if self.sequence is None else self.sequence[mask], self.sigma, self.units,
-                         self.n_effective * frac)
+                         self.n_effective * frac, self.floor * frac)
 
 
 @dataclass

@@ -12,7 +12,8 @@ candidate's bounds: one-sided for stiffnesses) by bounded linear least squares. 
 dS_e = S_lin(current) - S_lin(extended) is the score-test statistic (the Gauss-Newton form of Rao's score
 test, g_e^T (Schur complement of the GN matrix)^-1 g_e / 2 for an interior step): with the noise level
 sigma known dS_e / sigma^2 ~ chi^2_k under "no such effect", else the F statistic with sigma^2 estimated
-from the extended fit.  p-values are Bonferroni-corrected over the candidates scored.
+from the extended fit.  A reduction below ``Residuals.floor`` (round-off of the forward model) is no
+evidence at all, whatever the statistic of an exact fit would say.  p-values are Bonferroni-corrected over the candidates scored.
 
 Collinearity: the effect of candidate e on the residuals that the current model cannot mimic is
 P J_e (P = W-orthogonal projection off the columns of J_m), along the predicted step (for a zero step:
@@ -156,13 +157,13 @@ def score_candidates(lin: Linearisation, candidates, *, alpha: float = 0.01, n_p
         visibility = float(np.linalg.norm(PJ) / norm_full) if norm_full > scale_floor else 0.0
         effect = PJ @ step if np.any(step != 0) else PJ[:, 0]
         dof2 = max(res.n_effective - p - k, 1.0)
-        if visibility < INVISIBLE or drop <= 0:
+        if visibility < INVISIBLE or drop <= res.floor:
             stat, pval = 0.0, 1.0
         elif res.sigma is not None:
             stat = drop / res.sigma ** 2
             pval = float(stats.chi2.sf(stat, k))
         else:
-            s2 = max(S1, 1e-300 * max(S0, 1.0)) / dof2
+            s2 = max(S1, res.floor, 1e-300) / dof2
             stat = (drop / k) / s2
             pval = float(stats.f.sf(stat, k, dof2))
         padj = min(1.0, pval * n_tests)

@@ -61,6 +61,8 @@ from .model import PAPER2_MATERIAL, LVGeometry
 
 #: fitted in every model
 BASE_PARAMETERS = ("a", "a_f")
+#: relative misfit of round-off size (observations to ~1e-10 relative: the Newton tolerances)
+ROUND_OFF = 1e-20
 #: step of the central difference of the residual in the fibre angle (degrees)
 FIBRE_ANGLE_STEP = 0.05
 
@@ -459,8 +461,9 @@ class LVDiscovery(DiscoveryProblem):
         seg = np.array([s for _, s, _ in lab])
         dirs = np.array([d for _, _, d in lab])
         seq = np.array([f"{t:g}/{d}" for t, d in zip(times, dirs)])
+        data = self.lv.data_vector()
         return Residuals(r, self.weights, {"segment": seg, "direction": dirs, "time": times.astype(str)}, seq,
-                         self.noise, "strain")
+                         self.noise, "strain", floor=ROUND_OFF * float(np.sum(self.weights * data ** 2)))
 
     def linearise(self, fit: Fit, candidates) -> Linearisation:
         spec = fit.model

@@ -52,6 +52,8 @@ RANGES = ("low shear", "mid shear", "high shear")
 NOISE_MODELS = ("absolute", "relative")
 #: relative weights 1 / max(|t|, floor)^2 with floor = this fraction of the mode's largest force
 RELATIVE_FLOOR = 0.05
+#: relative misfit of round-off size (forces to ~1e-10 relative: the Newton tolerances)
+ROUND_OFF = 1e-20
 #: upper bound of a freed exponent (exp(b x) overflows the forward solves far beyond)
 EXPONENT_UPPER = 100.0
 
@@ -272,8 +274,10 @@ class ShearDiscovery(DiscoveryProblem):
             ranges += [RANGES[k] for k in third]
             seq += [md] * c.size
         weights = np.concatenate([self.problem.points[md][1] for md in self.problem.modes])
+        data = np.concatenate([self.problem.points[md][2] for md in self.problem.modes])
         return Residuals(np.concatenate(values), weights, {"mode": np.array(modes), "range": np.array(ranges)},
-                         np.array(seq), self.noise, "mN", n_effective=float(weights.size))
+                         np.array(seq), self.noise, "mN", n_effective=float(weights.size),
+                         floor=ROUND_OFF * float(np.sum(weights * data ** 2)))
 
     def linearise(self, fit: Fit, candidates) -> Linearisation:
         rf = self.restriction(fit.model)
