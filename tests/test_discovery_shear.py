@@ -25,8 +25,8 @@ from cardiac_nlp.discovery.statistics import nested_test, runs_test
 from cardiac_nlp.errors import InputError
 from cardiac_nlp.experiments.parameter_sets import get_parameter_set
 from cardiac_nlp.experiments.shear.data import load_builtin_dokos
-from cardiac_nlp.experiments.shear.discovery import FULL_LAW, SHEAR_CANDIDATES, ShearDiscovery
-from cardiac_nlp.experiments.shear.model import MODES, HomogeneousShearModel, make_shear_model
+from cardiac_nlp.experiments.shear.discovery import FULL_LAW, ShearDiscovery
+from cardiac_nlp.experiments.shear.model import HomogeneousShearModel, make_shear_model
 from cardiac_nlp.experiments.shear.synthetic import synthetic_data
 from cardiac_nlp.materials.constitutive import ConstitutiveModel
 from cardiac_nlp.materials.kernels import kernels_for
@@ -279,11 +279,16 @@ def test_discover_command_json_contract(tmp_path, capsys):
     saved = json.loads((out / "discovery.json").read_text())
     assert saved["final_misfit"] == pytest.approx(d["final_misfit"])
     assert "fibre-sheet" in (out / "report.md").read_text()
-    # resume from the checkpoints gives the same path
-    code = main(["discover", "--problem", "shear", "--data", "builtin", "--law", "ho-ti", "--out", str(out),
-                 "--json", "--quiet", "--overwrite"])
-    assert code == 0
-    assert json.loads(capsys.readouterr().out)["final_model"] == d["final_model"]
+
+
+def test_resumed_discovery_takes_the_same_path(tmp_path):
+    from cardiac_nlp.runtime.checkpoint import Checkpoint
+
+    data = synthetic_data(HomogeneousShearModel("ho"), HO2009, shears=SHEARS, noise=0.01, seed=2)
+    first = discover(ShearDiscovery(data, "homogeneous", law="ho-ti"), checkpoint=Checkpoint(tmp_path, {"x": 1}))
+    again = discover(ShearDiscovery(data, "homogeneous", law="ho-ti"), checkpoint=Checkpoint(tmp_path, {"x": 1}))
+    assert again.added == first.added
+    assert again.final.misfit == pytest.approx(first.final.misfit, rel=1e-8)
 
 
 @pytest.mark.parametrize("argv, message", [

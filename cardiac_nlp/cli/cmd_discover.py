@@ -13,9 +13,7 @@ figures; with ``--resume`` an interrupted run continues from its finished fits.
 """
 from __future__ import annotations
 
-import math
-
-from cardiac_nlp.cli.context import add_output_options, positive_int, run_settings
+from cardiac_nlp.cli.context import add_output_options, positive_float, positive_int, run_settings
 from cardiac_nlp.errors import InputError
 
 PROBLEMS = ("shear", "lv")
@@ -29,17 +27,6 @@ def _probability(text: str) -> float:
         raise argparse.ArgumentTypeError(f"expected a number in (0, 1), got {text!r}") from None
     if not (0 < v < 1):
         raise argparse.ArgumentTypeError(f"expected a number in (0, 1), got {text}")
-    return v
-
-
-def _positive_float(text: str) -> float:
-    import argparse
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
-    if not (math.isfinite(v) and v > 0):
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text}")
     return v
 
 
@@ -61,7 +48,7 @@ def register(subparsers) -> None:
     p.add_argument("--init", default="ho2009",
                    help="shear: starting parameters (set name or JSON; default ho2009); lv: JSON of a, b, a_f, "
                         "b_f (default Paper II material)")
-    p.add_argument("--noise", type=_positive_float, default=None,
+    p.add_argument("--noise", type=positive_float, default=None,
                    help="the measurement noise sigma when known (shear: mN, or a fraction with "
                         "--noise-model relative; lv: strain units); default: estimated from the residuals")
     p.add_argument("--noise-model", choices=("absolute", "relative"), default="absolute",

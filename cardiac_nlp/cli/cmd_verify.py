@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import argparse
 
+from cardiac_nlp.cli.context import positive_float
+
 
 def int_list(text: str) -> list[int]:
     """argparse ``type``: comma-separated positive integers ("2,4,8")."""
@@ -20,16 +22,6 @@ def int_list(text: str) -> list[int]:
     if not values or min(values) < 1:
         raise argparse.ArgumentTypeError(f"expected positive integers like 2,4,8, got {text!r}")
     return values
-
-
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
-    return value
 
 
 def verify_mms(args, ctx) -> dict:
@@ -72,7 +64,7 @@ def register(subparsers) -> None:
                      help="mesh sizes (boxes per edge; default 2,4,8)")
     mms.add_argument("--law", default="ho", help="material law: ho, ho-ti, guccione, neo-hookean (default ho)")
     mms.add_argument("--isochoric", action="store_true", help="use the isochoric split psi(Cbar)")
-    mms.add_argument("--t", type=_positive_float, default=0.2, help="scale t of the field (default 0.2)")
+    mms.add_argument("--t", type=positive_float, default=0.2, help="scale t of the field (default 0.2)")
     mms.add_argument("--params", default=None, choices=["ho-unit", "ho2009"],
                      help="named parameter set (default: ho-unit for the HO laws; ho2009 needs t <= 0.05)")
     mms.add_argument("--initial-guess", default="interpolant", choices=["interpolant", "continuation"],

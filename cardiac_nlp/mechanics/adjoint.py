@@ -19,20 +19,25 @@ from .newton import NewtonResult
 from .problem import MechanicsProblem
 
 
-def adjoint_solve(problem: MechanicsProblem, result: NewtonResult, rhs_free: np.ndarray) -> np.ndarray:
-    """lam with K_FF(w*)^T lam = rhs (rhs may be (n_free,) or (n_free, m))."""
+def _solve_at_state(problem: MechanicsProblem, result: NewtonResult, rhs_free: np.ndarray,
+                    transpose: bool) -> np.ndarray:
     K = getattr(result, "tangent", None)
     if K is None:
         _, K = problem.residual_and_tangent(result.w)
     fac = result.factorization
     if fac is not None:
         try:
-            return solve_with_refinement(K, fac, rhs_free, transpose=True)[0]
+            return solve_with_refinement(K, fac, rhs_free, transpose=transpose)[0]
         except SolverError:
             pass
     fac = factorize(K, symmetric=problem.symmetric_tangent)
     result.factorization = fac
-    return fac.solve_transpose(rhs_free)
+    return fac.solve_transpose(rhs_free) if transpose else fac.solve(rhs_free)
+
+
+def adjoint_solve(problem: MechanicsProblem, result: NewtonResult, rhs_free: np.ndarray) -> np.ndarray:
+    """lam with K_FF(w*)^T lam = rhs (rhs may be (n_free,) or (n_free, m))."""
+    return _solve_at_state(problem, result, rhs_free, transpose=True)
 
 
 def tangent_solve(problem: MechanicsProblem, result: NewtonResult, rhs_free: np.ndarray) -> np.ndarray:
@@ -41,18 +46,7 @@ def tangent_solve(problem: MechanicsProblem, result: NewtonResult, rhs_free: np.
     The counterpart of :func:`adjoint_solve` for few inputs and many observations (one solve per input
     direction instead of one per observation), with the same reuse of Newton's last factorisation.
     """
-    K = getattr(result, "tangent", None)
-    if K is None:
-        _, K = problem.residual_and_tangent(result.w)
-    fac = result.factorization
-    if fac is not None:
-        try:
-            return solve_with_refinement(K, fac, rhs_free)[0]
-        except SolverError:
-            pass
-    fac = factorize(K, symmetric=problem.symmetric_tangent)
-    result.factorization = fac
-    return fac.solve(rhs_free)
+    return _solve_at_state(problem, result, rhs_free, transpose=False)
 
 
 def total_derivative(problem: MechanicsProblem, result: NewtonResult, dt_dw_full: np.ndarray,

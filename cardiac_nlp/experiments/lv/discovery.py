@@ -27,8 +27,8 @@ tests check both against each other and against finite differences.  The fibre-a
 is a central difference of the residual (not of a solve) in the rotated fibres.
 
 Residuals: strains (dimensionless) and relative volume errors (V - V_obs) / V_obs, both weighted 1 (the
-thesis's objective eq. 3.16 with alpha = 1/2); regions segment x direction, the volume as region
-``cavity``; each sequence runs over the segments of one direction and time point.
+thesis's objective eq. 3.16 with alpha = 1/2); regions segment x direction x time point, the volume as
+segment ``cavity``; each sequence runs over the segments of one direction and time point.
 
 The regional-stiffness refit here is per AHA segment (a different, coarser model than the P1 stiffness
 fields of Paper III), and the loaded reference is scored and refitted in its first-order form (the
@@ -158,8 +158,9 @@ class LVPassiveModel:
             raise InputError("no measured segment is present in the mesh", source=meas.source, field="segment")
         self.chi = segment_shares(geom)
         self.model = ConstitutiveModel(get_law("ho-ti"), isochoric=True, active_stress=True)
-        self._problems: dict[float, MechanicsProblem] = {}
-        self._states: dict[float, list] = {}
+        self._problem: MechanicsProblem | None = None
+        self._offset = 0.0
+        self._states: list | None = None
         self.stats = {"forward_solves": 0, "newton_iterations": 0, "sensitivity_solves": 0}
         self._obs_index()
 
@@ -189,23 +190,29 @@ class LVPassiveModel:
 
     # -- the mechanics -------------------------------------------------------------------------------------
     def problem(self, fibre_offset: float) -> MechanicsProblem:
-        key = round(float(fibre_offset), 12)
-        pb = self._problems.get(key)
-        if pb is None:
-            fib = self.geom.fibres if key == 0 else rotate_fibres(self.geom.fibres, key)
+        """The mechanics problem with the fibres rotated by ``fibre_offset`` degrees (one problem, fibres
+        swapped at the quadrature points, so that warm starts survive a change of the angle)."""
+        if self._problem is None:
             nv = self.geom.n_vertices
             fields = {"a": np.full(nv, self.material["a"]), "b": self.material["b"],
                       "a_f": np.full(nv, self.material["a_f"]), "b_f": self.material["b_f"], "Ta": 0.0}
-            pb = MechanicsProblem(self.geom.mesh, self.model, fields, fibres=fib,
+            pb = MechanicsProblem(self.geom.mesh, self.model, fields, fibres=self.geom.fibres,
                                   quadrature_degree=self.quadrature_degree,
                                   **lv_boundary_conditions(spring=self.spring, pressure=0.0))
-            if len(self._problems) > 4:
-                self._problems.pop(next(iter(self._problems)))
-            self._problems[key] = pb
+            self._problem, self._offset = pb, 0.0
             self.volume = CavityVolume(pb, "endo", base_point=(0.0, 0.0, 0.0))
             self.strain = RegionalStrain(pb, self.geom.segments, self.geom.directions, kind="grad_u",
                                          segment_ids=self.segment_ids)
+        pb = self._problem
+        if float(fibre_offset) != self._offset:
+            pb.fibres = self.fibres_at(float(fibre_offset))
+            self._offset = float(fibre_offset)
         return pb
+
+    def fibres_at(self, offset: float) -> np.ndarray:
+        """Fibres (f, s, n) at the quadrature points, rotated by ``offset`` degrees."""
+        pb = self._problem
+        return fibres_at_points(rotate_fibres(self.geom.fibres, offset), pb.mesh, pb.cq)
 
     def stiffness_scale(self, values: Mapping) -> np.ndarray:
         s = np.ones(self.geom.n_vertices)
@@ -234,9 +241,8 @@ class LVPassiveModel:
         pb = self.problem(offset)
         cs = ContinuationSolver(pb, max_increment={"pressure:endo": 0.25, "Ta": 2.0, "a": 0.5 * values["a"],
                                                    "a_f": 0.5 * values["a_f"]}, newton=self.newton)
-        key = round(offset, 12)
         results = None
-        warm = self._states.get(key)
+        warm = self._states
         if warm is not None:
             try:
                 results = [self._solve_state(pb, cs, values, k, w, start) for k, (w, start) in enumerate(warm)]
@@ -250,7 +256,7 @@ class LVPassiveModel:
             for k in range(self.meas.n_times):
                 results.append(self._solve_state(pb, cs, values, k, w, start))
                 w, start = results[-1][0].w, results[-1][1]
-        self._states = {key: [(res.w.copy(), dict(inputs)) for res, inputs in results]}
+        self._states = [(res.w.copy(), dict(inputs)) for res, inputs in results]
         self.stats["forward_solves"] += 1
         return pb, results
 
@@ -299,9 +305,9 @@ class LVPassiveModel:
             h = FIBRE_ANGLE_STEP
             saved = pb.fibres
             try:
-                pb.fibres = fibres_at_points(rotate_fibres(self.geom.fibres, off + h), pb.mesh, pb.cq)
+                pb.fibres = self.fibres_at(off + h)
                 rp = pb.residual(w, inputs)
-                pb.fibres = fibres_at_points(rotate_fibres(self.geom.fibres, off - h), pb.mesh, pb.cq)
+                pb.fibres = self.fibres_at(off - h)
                 rm = pb.residual(w, inputs)
             finally:
                 pb.fibres = saved
@@ -391,7 +397,7 @@ class LVRestriction(ReducedFunctional):
 class LVDiscovery(DiscoveryProblem):
     """The passive LV as a :class:`~cardiac_nlp.discovery.loop.DiscoveryProblem` (module docstring)."""
 
-    region_by = ("segment", "direction")
+    region_by = ("segment", "direction", "time")
     units = "strain"
 
     def __init__(self, geom: LVGeometry, meas: LVMeasurements, *, material: Mapping | None = None,
@@ -499,7 +505,43 @@ class LVDiscovery(DiscoveryProblem):
         return out
 
     def figures(self, result, folder) -> list:
-        return []
+        """``discovery_fit.png``: model against measured strains, and the pressure-volume points, of the
+        starting and the final model."""
+        from ...reports.figures import pyplot, save_figure
+
+        plt = pyplot()
+        lv = self.lv
+        data = lv.data_vector()
+        is_vol = np.array([row[1] == "volume" for row in lv.rows])
+        dirs = np.array([lab[2] for lab in lv.labels])
+        fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.6))
+        for fit, marker, tag in ((result.initial, "x", "start"), (result.final, "o", "final")):
+            model = fit.residuals.values + data
+            for d, col in zip(DIRECTIONS, ("tab:red", "tab:green", "tab:blue")):
+                sel = (dirs == d) & ~is_vol
+                ax1.plot(data[sel], model[sel], marker, color=col, ms=4, mfc="none" if marker == "o" else col,
+                         label=f"{tag} ({fit.label}): {d}")
+            k_vol = [row[0] for row in lv.rows if row[1] == "volume"]
+            V_obs = lv.meas.volume_mL[k_vol]
+            ax2.plot(V_obs * model[is_vol], lv.meas.pressure_kPa[k_vol], marker + "-", ms=5,
+                     label=f"{tag}: {fit.label}")
+        k_vol = [row[0] for row in lv.rows if row[1] == "volume"]
+        ax2.plot(lv.meas.volume_mL[k_vol], lv.meas.pressure_kPa[k_vol], "ks", ms=6, label="data")
+        lim = [float(np.min(data[~is_vol])), float(np.max(data[~is_vol]))]
+        ax1.plot(lim, lim, "k--", lw=1)
+        ax1.set_xlabel("measured segment strain")
+        ax1.set_ylabel("model segment strain")
+        ax1.legend(fontsize=7, ncol=2)
+        ax1.grid(alpha=0.3)
+        ax2.set_xlabel("cavity volume (mL)")
+        ax2.set_ylabel("pressure (kPa)")
+        ax2.legend(fontsize=8)
+        ax2.grid(alpha=0.3)
+        fig.suptitle("LV: segment strains (c red, r green, l blue) and pressure-volume points, start vs final")
+        fig.tight_layout()
+        path = folder / "discovery_fit.png"
+        save_figure(fig, path)
+        return [path]
 
 
 def synthetic_measurements(geom: LVGeometry, pressures, *, material: Mapping | None = None, spring: float = 1.0,
