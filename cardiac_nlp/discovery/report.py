@@ -138,6 +138,17 @@ def _fmt(v, digits=4) -> str:
     return str(v)
 
 
+def _flat(d: dict, prefix: str = "") -> dict:
+    """Scalar entries of a nested dict as ``{"a.b": value}`` (lists and None left out)."""
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        elif isinstance(v, (int, float, str)) and not isinstance(v, bool):
+            out[f"{prefix}{k}"] = v
+    return out
+
+
 def markdown(result: DiscoveryResult, figures: list[str]) -> str:
     d = result.to_dict()
     u = result.problem.units
@@ -175,6 +186,9 @@ def markdown(result: DiscoveryResult, figures: list[str]) -> str:
     lines += ["## Rounds", ""]
     for r in result.rounds:
         lines += [f"### Round {r.index}: {r.fit.label} (S = {_fmt(r.fit.misfit)} {u}^2)", ""]
+        desc = _flat(result.problem.describe_fit(r.fit))
+        if desc:
+            lines += ["Fit: " + ", ".join(f"{k} = {_fmt(v)}" for k, v in desc.items()) + ".", ""]
         dis = r.analysis.disagreeing
         if dis:
             lines.append("Regions where model and data disagree beyond the noise: " +

@@ -497,7 +497,14 @@ class LVDiscovery(DiscoveryProblem):
 
     def describe_fit(self, fit: Fit) -> dict:
         vals = dict(fit.model.values)
-        out = {"a_kPa": vals.get("a"), "a_f_kPa": vals.get("a_f"), "effects": list(fit.model.effects)}
+        res = fit.residuals
+        vol = np.array([row[1] == "volume" for row in self.lv.rows])
+        parts = {"volume": float(np.sum(res.weights[vol] * res.values[vol] ** 2)),
+                 "strain": float(np.sum(res.weights[~vol] * res.values[~vol] ** 2))}
+        out = {"a_kPa": vals.get("a"), "a_f_kPa": vals.get("a_f"), "effects": list(fit.model.effects),
+               "misfit_parts": parts,
+               "volume_rms_relative": math.sqrt(parts["volume"] / max(int(np.sum(vol)), 1)),
+               "strain_rms": math.sqrt(parts["strain"] / max(int(np.sum(~vol)), 1))}
         for e in fit.model.effects:
             c = self._by_name.get(e)
             if c is not None:
