@@ -14,6 +14,7 @@ geometry) and the cavity volumes (eq. 3.13) measured at the time points of an
 ``loaded-reference``   the image geometry is loaded by a residual cavity pressure p_0 = theta >= 0 (kPa;
                        thesis §3.4.3: missing unloading), in its first-order form: the image state is the
                        equilibrium at p_0, so the data at pressure p are modelled by the load p - p_0
+                       (p_0 at most the lowest measured pressure: the image is the least loaded state)
 ``atrial-tension``     residual active tension T_a = theta >= 0 (kPa, active stress along f) at the last
                        time point (atrial systole, thesis §4.4)
 =====================  ===================================================================================
@@ -63,6 +64,8 @@ from .model import PAPER2_MATERIAL, LVGeometry
 BASE_PARAMETERS = ("a", "a_f")
 #: relative misfit of round-off size (observations to ~1e-10 relative: the Newton tolerances)
 ROUND_OFF = 1e-20
+#: upper bound of the residual active tension (kPa)
+TA_UPPER = 20.0
 #: step of the central difference of the residual in the fibre angle (degrees)
 FIBRE_ANGLE_STEP = 0.05
 
@@ -409,7 +412,7 @@ class LVDiscovery(DiscoveryProblem):
         self.noise = noise
         self.catalogue = list(lv_candidates(geom, meas) if candidates is None else candidates)
         self.weights = np.ones(len(self.lv.rows))
-        self.options = {"max_iter": 60, "tol": 1e-9, "acceptable_tol": 1e-7, **dict(options or {})}
+        self.options = {"max_iter": 60, "tol": 1e-7, "acceptable_tol": 1e-5, **dict(options or {})}
         self.title = f"LV ({geom.n_vertices} vertices, {meas.n_times} time points, {meas.source})"
         self._by_name = {c.name: c for c in self.catalogue}
 
@@ -435,6 +438,12 @@ class LVDiscovery(DiscoveryProblem):
             elif n == "log_spring":
                 lo.append(-7.0)
                 hi.append(7.0)
+            elif n == "p0_kPa":  # the image is the least loaded state: p_0 <= the lowest measured pressure
+                lo.append(0.0)
+                hi.append(max(float(np.min(self.lv.meas.pressure_kPa)), 1e-3))
+            elif n == "Ta_kPa":
+                lo.append(0.0)
+                hi.append(TA_UPPER)
             else:
                 lo.append(c.lower[c.parameters.index(n)] if c is not None else -np.inf)
                 hi.append(min(c.upper[c.parameters.index(n)], 50.0) if c is not None else np.inf)
