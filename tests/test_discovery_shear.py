@@ -146,6 +146,7 @@ def test_score_matches_refit_of_a_linear_model_and_groups_collinear_candidates()
     assert scores["quad"].significant and scores["quad"].rank in (1, 2)
     assert set(scores["quad"].group) == {"quad", "quad-copy"}  # the data cannot tell them apart
     assert scores["neg-quad"].reduction == 0.0 and "neg-quad" not in scores["quad"].group  # one-sided
+    assert "neg-quad" in scores["quad"].opposite
     assert scores["line"].visibility == pytest.approx(0.0, abs=1e-10)  # absorbed by the model
     assert not scores["line"].significant
     # the score's gradient is the adjoint dS/dtheta = 2 B^T r

@@ -218,6 +218,10 @@ def markdown(result: DiscoveryResult, figures: list[str]) -> str:
             groups = {tuple(s.group) for s in r.scores if s.group}
             for g in sorted(groups):
                 lines.append(f"The data cannot tell apart: {', '.join(g)} (collinear Gauss-Newton columns).")
+            pairs = sorted({tuple(sorted((s.name, o))) for s in r.scores for o in s.opposite})
+            for a, b in pairs:
+                lines.append(f"{a} and {b} act in opposite directions on the residuals: these data see only "
+                             f"their difference (more {a} is less {b}).")
             lines.append("")
         for f in r.refits:
             if f.fit is None:

@@ -22,7 +22,8 @@ the direction of a positive theta_e).  ``visibility``
 all (a column below round-off of the model's own columns), and
 candidates whose effect vectors have cos >= ``collinearity`` (|cos| unless both are one-sided, see
 :func:`effect_cosines`) form one group: the data cannot tell them
-apart, and the report names the group.
+apart, and the report names the group.  Two one-sided candidates with cos <= -``collinearity`` are
+``opposite``: the data see only their difference (adding one is removing the other).
 """
 from __future__ import annotations
 
@@ -80,6 +81,7 @@ class Score:
     visibility: float
     effect: np.ndarray = field(repr=False, default=None)  # P J_e theta_e (or P J_e[:, 0] for a zero step)
     group: tuple = ()
+    opposite: tuple = ()  # one-sided candidates whose effect is the negative of this one's (cos <= -threshold)
     rank: int = 0
 
     @property
@@ -92,7 +94,8 @@ class Score:
                 "score": self.reduction, "statistic": self.statistic, "p_value": self.p_value,
                 "p_adjusted": self.p_adjusted, "significant": self.significant,
                 "predicted_step": dict(zip(self.candidate.parameters, self.step.tolist())),
-                "visibility": self.visibility, "group": list(self.group), "rank": self.rank}
+                "visibility": self.visibility, "group": list(self.group), "opposite": list(self.opposite),
+                "rank": self.rank}
 
 
 def _solve(A, b, lo, hi):
@@ -220,6 +223,7 @@ def _groups(scores: list[Score], threshold: float) -> None:
     for i, s in enumerate(visible):
         members = comps[find(i)]
         s.group = tuple(members) if len(members) > 1 else ()
+        s.opposite = tuple(visible[j].name for j in range(n) if j != i and C[i, j] <= -threshold)
 
 
 def significance_level(alpha: float, n_tests: int) -> float:
