@@ -94,7 +94,8 @@ def plot_scores(result: DiscoveryResult, path: Path) -> Path:
     plt = pyplot()
     rounds = [r for r in result.rounds if r.scores]
     n = max(len(rounds), 1)
-    fig, axes = plt.subplots(1, n, figsize=(4.2 * n, 3.8), squeeze=False)
+    tall = max(3.8, 1.2 + 0.16 * max((len(r.scores) for r in rounds), default=1))
+    fig, axes = plt.subplots(1, n, figsize=(max(4.2 * n, 7.5), tall), squeeze=False)
     for ax, r in zip(axes[0], rounds):
         names = [s.name for s in r.scores]
         vals = [max(s.reduction, 0.0) for s in r.scores]
@@ -121,8 +122,8 @@ def plot_scores(result: DiscoveryResult, path: Path) -> Path:
         ax.set_title(f"round {r.index}: {r.fit.label} -> adds {added}", fontsize=9)
         ax.legend(fontsize=7, loc="lower right")
         ax.grid(alpha=0.3, axis="x")
-    fig.suptitle("score tests (adjoint gradient + Gauss-Newton curvature); red: added, orange: significant",
-                 fontsize=10)
+    fig.suptitle("score tests (adjoint gradient + Gauss-Newton curvature)\nred: added, orange: significant, "
+                 "grey: not significant", fontsize=10)
     fig.tight_layout()
     save_figure(fig, path)
     return path
