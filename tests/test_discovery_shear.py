@@ -317,3 +317,70 @@ def test_fe_cube_orthotropic_data_fitted_transversely_isotropic_names_sheet_term
     assert res.final.misfit <= 1e-8 * res.initial.misfit
     for k, v in HO2009.items():
         assert res.final.params[k] == pytest.approx(v, rel=1e-4), k
+
+
+def _linear_problem(seed=0):
+    """r = A m + b_e theta_e - d with the twin candidates x^2 and x^2 (1 + 1e-4 x): a problem-agnostic run."""
+    from cardiac_nlp.discovery.loop import DiscoveryProblem, Fit
+    from cardiac_nlp.nlp.controls import Controls
+    from cardiac_nlp.nlp.minimize import minimize
+    from cardiac_nlp.nlp.reduced import Evaluation, ReducedFunctional
+
+    rng = np.random.default_rng(seed)
+    n = 120
+    x = np.linspace(0, 1, n)
+    columns = {"m0": np.ones(n), "m1": x, "quad": x ** 2, "quad-twin": x ** 2 * (1 + 1e-4 * x), "sine": np.sin(9 * x)}
+    sigma = 0.01
+    d = 1.0 + 2.0 * x + 0.3 * x ** 2 + sigma * rng.standard_normal(n)
+
+    class LS(ReducedFunctional):
+        supports_gauss_newton = True
+
+        def __init__(self, names):
+            super().__init__(Controls(names, [-10.0 if k.startswith("m") else 0.0 for k in names], 10.0))
+            self.A = np.column_stack([columns[k] for k in names])
+
+        def compute(self, m, *, gradient, gauss_newton):
+            r = self.A @ m - d
+            return Evaluation(float(r @ r), 2 * self.A.T @ r, 2 * self.A.T @ self.A)
+
+    class Linear(DiscoveryProblem):
+        region_by = ("half",)
+        units = "-"
+        title = "linear"
+
+        def initial_model(self):
+            return ("m0", "m1")
+
+        def candidates(self, model):
+            return [Candidate(k, "constitutive", k, (k,), (0.0,), (math.inf,)) for k in ("quad", "quad-twin", "sine")
+                    if k not in model]
+
+        def extend(self, model, candidate):
+            return model + (candidate.name,)
+
+        def fit(self, model, start=None):
+            rf = LS(model)
+            m0 = [dict(start or {}).get(k, 0.0) for k in model]
+            res = minimize(rf, m0, method="ipopt", hessian="gauss-newton", scaling="none",
+                           options={"tol": 1e-12})
+            m = rf.controls.join(res.params)
+            r = rf.A @ m - d
+            return Fit(model, res, Residuals(r, 1.0, {"half": (x > 0.5).astype(int)}, np.zeros(n)), len(model),
+                       "+".join(model), dict(res.params))
+
+        def linearise(self, fit, candidates):
+            A = np.column_stack([columns[k] for k in fit.model])
+            return Linearisation(fit.residuals, A, {c.name: columns[c.name][:, None] for c in candidates})
+
+    return Linear()
+
+
+def test_loop_on_a_linear_problem_names_the_indistinguishable_twin():
+    res = discover(_linear_problem())
+    assert len(res.added) == 1 and res.added[0] in ("quad", "quad-twin")
+    other = ({"quad", "quad-twin"} - set(res.added)).pop()
+    step = res.steps()[0]
+    assert other in step["group"] and other in step["ambiguous_with"]
+    assert step["relative_drop"] > 0.8
+    assert "sine" not in res.added
