@@ -7,7 +7,8 @@
 * :mod:`~.problem` -- :class:`ShearFitProblem`, the misfit eq. 2.15 as a reduced functional;
 * :mod:`~.fullspace` -- the same fit as one Pyomo NLP over parameters and all load states;
 * :mod:`~.fit` -- one fit in either space, multi-start, mesh continuation;
-* :mod:`~.identifiability`, :mod:`~.figures` -- standard errors and sloppy directions; Fig. 2.3 and friends.
+* :mod:`~.identifiability`, :mod:`~.figures` -- standard errors and sloppy directions; Fig. 2.3 and friends;
+* :mod:`~.discovery` -- which strain-energy terms the data ask for (model-discrepancy discovery).
 """
 from .model import (MODES, FEShearModel, HomogeneousShearModel, ShearModel, ShearResponse, make_shear_model,
                     parse_mode)
