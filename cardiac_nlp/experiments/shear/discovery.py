@@ -33,7 +33,7 @@ from ...discovery.loop import DiscoveryProblem, Fit
 from ...discovery.residuals import Residuals
 from ...discovery.scoring import Linearisation, Score
 from ...errors import InputError
-from ...materials.laws import INVARIANT_TERMS, InvariantLaw, get_law
+from ...materials.laws import INVARIANT_BASES, INVARIANT_TERMS, InvariantLaw, get_law
 from ...nlp.controls import Controls
 from ...nlp.minimize import minimize
 from ...nlp.reduced import Evaluation, ReducedFunctional
@@ -166,15 +166,13 @@ class ShearDiscovery(DiscoveryProblem):
                  gauss: int = DEFAULT_GAUSS,
                  model_options: Mapping | None = None, options: Mapping | None = None):
         start_law = get_law(law)
-        terms = InvariantLaw("ho").base_terms if start_law.name == "ho" else None
-        if terms is None:
-            if start_law.name == "ho-ti":
-                terms = ("iso", "f")
-            elif isinstance(start_law, InvariantLaw):
-                terms = start_law.base_terms + start_law.extra_terms
-            else:
-                raise InputError(f"discovery on the shear cube starts from a Holzapfel-Ogden-type law, not "
-                                 f"'{law}'", field="law", fix="use ho-ti, ho or e.g. ho-ti+n")
+        if isinstance(start_law, InvariantLaw):
+            terms = start_law.base_terms + start_law.extra_terms
+        elif start_law.name in INVARIANT_BASES:
+            terms = INVARIANT_BASES[start_law.name]
+        else:
+            raise InputError(f"discovery on the shear cube starts from a Holzapfel-Ogden-type law, not '{law}'",
+                             field="law", fix="use ho-ti, ho or e.g. ho-ti+n")
         if "vol" in terms:
             raise InputError("the starting law may not contain the volumetric term", field="law")
         if noise is not None and not (isinstance(noise, (int, float)) and math.isfinite(noise) and noise > 0):
