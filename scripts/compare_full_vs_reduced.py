@@ -9,7 +9,11 @@ counters from a JSON file.  All paths of a case start from the same point:
 * ``shear-fe-n<N>`` (or ``shear-fe-n<N>-g<G>``): Taylor-Hood N x N x N cube, quadrature degree 2 in every
   path (keeps the full-space NLP small), G = ``--gauss-fe`` (default 10) or the ``-g<G>`` suffix Gauss
   points per mode;
-* ``lv-coarse``: one contraction state of the coarse prolate-ellipsoid LV (86 gamma unknowns), synthetic data.
+* ``lv-coarse``: one contraction state of the coarse prolate-ellipsoid LV (86 gamma unknowns), synthetic data;
+* ``lv-paper2-<NL>x<NC>x<NT>`` (e.g. ``lv-paper2-4x8x1``, 62 vertices) and ``lv-paper2-small`` (687
+  vertices): the first contraction point of the Paper II synthetic cycle (human-sized ellipsoid, a = 1.291
+  kPa, ..., 4.8 kPa, apex wave) with alpha = 0.8, lambda = 0.01, started from the passive state at gamma = 0 --
+  the problem the 8-point workflow solves, on meshes the full space can hold.
 
 Paths: ``full`` -- :func:`cardiac_nlp.experiments.shear.fit.fit` with ``space="full"`` /
 :func:`cardiac_nlp.experiments.lv.contraction.fit_contraction` (exact Hessian, MUMPS pivot order 0, no
@@ -37,7 +41,7 @@ import tempfile
 import time
 from pathlib import Path
 
-DEFAULT_CASES = ("shear-homogeneous", "shear-fe-n1", "shear-fe-n2", "shear-fe-n3-g3", "lv-coarse")
+DEFAULT_CASES = ("shear-homogeneous", "shear-fe-n1", "shear-fe-n2", "shear-fe-n3-g3", "lv-coarse", "lv-paper2-4x8x1")
 PATHS = ("full", "reduced-lbfgs", "reduced-gn")
 KEYS = ("params", "objective", "iterations", "wall_s", "peak_mem_mb", "n_variables", "n_constraints",
         "function_evaluations", "gradient_evaluations", "linear_solves", "build_s")
@@ -64,6 +68,29 @@ def _shear_problem(case: str, args):
                            model_options=opts), G
 
 
+def _lv_problem(case: str, args):
+    """(one LV contraction state, gamma start) of an ``lv-*`` case (see the module docstring)."""
+    from cardiac_nlp.experiments.lv import contraction as lvc
+    from cardiac_nlp.experiments.lv import contraction_synthetic as cs
+
+    if case == "lv-coarse":
+        return lvc.make_lv_problem(), args.gamma0
+    tail = case.split("lv-paper2-", 1)[1]
+    if tail in ("small", "medium", "large"):
+        model = lvc.contraction_model(size=tail)
+    else:
+        model = lvc.contraction_model(size=None, resolution=tuple(int(v) for v in tail.split("x")))
+    pressures = cs.PAPER2_PRESSURES[:4]
+    gamma = cs.wave_gamma(model, len(pressures), 3)
+    states, volumes, strains = cs.simulate(model, pressures, gamma)
+    k = 3
+    problem = lvc.contraction_problem(model, pressure=pressures[k], volume_mL=volumes[k],
+                                      strains=model.strain.values(states[k]), alpha=0.8, lam=0.01)
+    problem.w_passive = states[k - 1]  # equilibrium at gamma = 0 and the same pressure (4.8 kPa)
+    problem.gamma_true = gamma[k]
+    return problem, 0.0
+
+
 def _row(r, setup_s: float, **extra) -> dict:
     """The comparison's columns from a FitResult."""
     c = r.counts
@@ -82,18 +109,15 @@ def run_worker(case: str, path: str, args) -> dict:
     if args.max_wall:
         opts["max_wall_time"] = float(args.max_wall)
     hessian = {"full": None, "reduced-lbfgs": "limited-memory", "reduced-gn": "gauss-newton"}[path]
-    if case == "lv-coarse":
+    if case.startswith("lv-"):
         from cardiac_nlp.experiments.lv import contraction_fit as lv
-        from cardiac_nlp.experiments.lv.contraction import make_lv_problem
 
-        problem = make_lv_problem()
+        problem, gamma0 = _lv_problem(case, args)
         setup_s = time.perf_counter() - t_start
-        if path == "reduced-gn":
-            return {"error": "the contraction functional gives no Gauss-Newton matrix yet"}
-        r = lv.fit_contraction(problem, args.gamma0, space="full" if path == "full" else "reduced",
+        r = lv.fit_contraction(problem, gamma0, space="full" if path == "full" else "reduced",
                                hessian=hessian, options=opts)
         return _row(r, setup_s, state_residual=lv.lv_state_residual(problem, r),
-                    objective_parts=r.report["parts"])
+                    objective_parts=r.report["parts"], n_gamma=problem.n_gamma)
 
     from cardiac_nlp.experiments.parameter_sets import get_parameter_set
     from cardiac_nlp.experiments.shear import fit as sf
@@ -206,7 +230,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--json", help="write the comparison JSON here")
     ap.add_argument("--cases", default=",".join(DEFAULT_CASES),
-                    help="comma list of shear-homogeneous, shear-fe-n<N>, lv-coarse")
+                    help="comma list of shear-homogeneous, shear-fe-n<N>, lv-coarse, lv-paper2-<NL>x<NC>x<NT>, "
+                         "lv-paper2-small")
     ap.add_argument("--gauss-fe", type=int, default=10, help="Gauss points per mode of the FE cases")
     ap.add_argument("--gauss-hom", type=int, default=40, help="Gauss points per mode, homogeneous case")
     ap.add_argument("--quadrature-degree", type=int, default=2)

@@ -309,4 +309,22 @@ def write_fields(path, mesh: TetMesh, fields: Mapping[str, np.ndarray]) -> Path:
     return write_mesh(path, mesh, point_data=pd, cell_data=cd)
 
 
-__all__ = ["read_mesh", "write_mesh", "write_fields"]
+def write_time_series(path, mesh: TetMesh, steps: Sequence[tuple[float, Mapping[str, np.ndarray]]]) -> Path:
+    """Write an XDMF time series (``path`` .xdmf + its .h5) of fields on the tetrahedra for ParaView: one
+    ``(time, fields)`` per step, fields as in :func:`write_fields`."""
+    import meshio
+
+    path = Path(path)
+    if path.suffix.lower() not in (".xdmf", ".xmf"):
+        raise MeshError("a time series is written as XDMF", source=str(path), fix="use a .xdmf file name")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    # meshio puts the .h5 next to the working directory, and names it so in the XML: write from the folder
+    with contextlib.chdir(path.parent), meshio.xdmf.TimeSeriesWriter(path.name) as writer:
+        writer.write_points_cells(mesh.points, [("tetra", mesh.cells)])
+        for t, fields in steps:
+            pd, cd = _split_fields(mesh, fields)
+            writer.write_data(float(t), point_data=pd, cell_data={k: [np.asarray(v)] for k, v in cd.items()})
+    return path
+
+
+__all__ = ["read_mesh", "write_mesh", "write_fields", "write_time_series"]

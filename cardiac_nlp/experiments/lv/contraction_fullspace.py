@@ -15,6 +15,7 @@ import numpy as np
 import pyomo.environ as pyo
 from pyomo.common.gc_manager import PauseGC
 
+from ...errors import InputError
 from ...nlp.controls import Controls
 from ...nlp.fullspace import FullSpaceNLP, StateBuilder, control_fields, new_model, solve_full_space, tally
 from ...nlp.result import FitResult
@@ -48,6 +49,9 @@ def build_full_space(problem: LVContractionProblem, gamma0=None, w0=None) -> Con
 def _build(problem: LVContractionProblem, gamma0, w0) -> ContractionFullSpace:
     started = time.perf_counter()
     pb = problem.mechanics
+    if problem.representation != "regional":
+        raise InputError("the full-space contraction model has one gamma per vertex",
+                         field="representation", fix="use the reduced space for the global gamma")
     nv = problem.n_gamma
     g0 = np.zeros(nv) if gamma0 is None else np.broadcast_to(np.asarray(gamma0, float), (nv,)).copy()
     if w0 is None:
@@ -57,14 +61,17 @@ def _build(problem: LVContractionProblem, gamma0, w0) -> ContractionFullSpace:
     builder = StateBuilder(pb, ("gamma",))
     model.state = pyo.Block()
     state = builder.add_state(model.state, "contraction", problem.inputs(g0), w0, control_fields(controls, gam))
-    V = state.cavity_volume(problem.volume, name="V")
-    eps = state.linear_observation("eps", problem.strain.B, problem.strain.offset)
+    mask = problem.strain_mask
+    B = problem.strain.B[mask]
+    eps = state.linear_observation("eps", B, problem.strain.offset[mask])
     reg = problem.K_reg.tocoo()
     a = problem.alpha
+    data = (1 - a) * sum((float(e) - eps[i]) ** 2 for i, e in enumerate(problem.eps_obs[mask]))
+    if problem.has_volume:
+        V = state.cavity_volume(problem.volume, name="V")
+        data = data + a * ((problem.V_obs - V) / problem.V_obs) ** 2
     model.misfit = pyo.Objective(expr=(
-        a * ((problem.V_obs - V) / problem.V_obs) ** 2
-        + (1 - a) * sum((float(e) - eps[i]) ** 2 for i, e in enumerate(problem.eps_obs))
-        + problem.lam * sum(float(v) * gam[i] * gam[j] for i, j, v in zip(reg.row, reg.col, reg.data))),
+        data + problem.lam * sum(float(v) * gam[i] * gam[j] for i, j, v in zip(reg.row, reg.col, reg.data))),
         sense=pyo.minimize)
     counts = tally(controls, [state])
     counts["n_aux"] = builder.law.n_aux
