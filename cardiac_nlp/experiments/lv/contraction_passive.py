@@ -25,8 +25,8 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from ...errors import InputError, SolverError
-from ...mechanics.linear_solver import factorize, solve_with_refinement
+from ...errors import InputError
+from ...mechanics.adjoint import tangent_solve
 from ...mechanics.newton import ContinuationSolver
 from ...nlp.controls import Controls
 from ...nlp.minimize import minimize
@@ -115,14 +115,7 @@ class AtrialSystoleMisfit(ReducedFunctional):
             prev = self._states[i]
             r, C = self._residuals(i, res.w)
             dRdm = np.column_stack([pb.input_jacobian(res.w, k, target).toarray()[:, 0] for k in self.parameters])
-            K = getattr(res, "tangent", None)
-            if K is None:
-                K = pb.residual_and_tangent(res.w, target)[1]
-            try:
-                dw = solve_with_refinement(K, res.factorization, -dRdm)[0] if res.factorization is not None \
-                    else factorize(K).solve(-dRdm)
-            except SolverError:
-                dw = factorize(K, symmetric=pb.symmetric_tangent).solve(-dRdm)
+            dw = tangent_solve(pb, res, -dRdm)
             self.stats["sensitivity_solves"] += 1
             rs.append(r)
             Js.append(C @ dw)
