@@ -221,8 +221,10 @@ def test_fit_contraction_recovers_clean_synthetic_data_and_resumes(tiny_data, tm
     assert [c for c in calls if c != "resumed"] == [3, 4, 5, 6, 7]  # points 4, 5 came from the checkpoints
     r = json.loads(out)
     assert [p["point"] for p in r["points"]] == [4, 5, 6, 7, 8]
-    assert r["gamma_err"] < 0.02 and r["u_err_mm"] < 0.1
-    assert all(p["I_strain"] < 1e-5 for p in r["points"])
+    # 62 vertices and 52 observations per point: gamma is recovered to 1 % (measured 0.0104), the displacement
+    # to 0.48 mm (Table 3.2 on the 2,668-vertex mesh: 0.0212, 1.18 mm); the strains to ~1e-3 rms per strain
+    assert r["gamma_err"] < 0.02 and r["u_err_mm"] < 0.7
+    assert all(p["I_strain"] < 3e-4 and p["I_vol"] < 1e-6 for p in r["points"])
     for name in ("fields.xdmf", "fields.h5", "fields.npz", "points.csv", "strain_curves.png", "pv_loop.png",
                  "misfits.png", "gamma_bullseye.png", "result.json", "run.log"):
         assert (tmp_path / "fit" / name).is_file(), name

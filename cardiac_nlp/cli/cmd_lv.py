@@ -205,11 +205,11 @@ def _geometry_options(args) -> dict:
     """Keyword arguments of :func:`~cardiac_nlp.experiments.lv.model.load_geometry` from the mesh options
     (only what was given: the experiment supplies its own defaults)."""
     out = {}
+    res = _resolution(args.resolution)  # checked even when --mesh makes it moot
     if args.mesh:
         out["mesh_file"] = args.mesh
         out["markers"] = _markers(args.markers)
     else:
-        res = _resolution(args.resolution)
         if res:
             out["resolution"] = res
             out["size"] = None
@@ -439,6 +439,8 @@ def fit_contraction_handler(args, ctx) -> dict:
             truth_dir = data_dir / "truth"
         model = contraction_model(material=settings.material0, spring=args.spring, **geometry)
         truth = read_truth(truth_dir) if truth_dir else None
+        if truth is not None:
+            ca.check_truth(model, truth, meas.n_times)
         n_c = meas.n_times - settings.n_passive
         bar = ctx.progress(total=n_c + 1, desc="points")
 

@@ -27,8 +27,10 @@ def segment_wedges():
     return out
 
 
-def draw_bullseye(ax, values, *, vmin=None, vmax=None, cmap="viridis", labels: bool = True, fmt: str = "{:.2f}"):
-    """Draw segment ``values`` (17,) on ``ax``; returns the ScalarMappable for a colour bar."""
+def draw_bullseye(ax, values, *, vmin=None, vmax=None, cmap="viridis", labels: bool = True, numbers: bool = True,
+                  fmt: str = "{:.2f}"):
+    """Draw segment ``values`` (17,) on ``ax`` (``labels``: the values, with the segment ``numbers``); returns
+    the ScalarMappable for a colour bar."""
     import matplotlib as mpl
     from matplotlib.patches import Wedge
 
@@ -48,8 +50,8 @@ def draw_bullseye(ax, values, *, vmin=None, vmax=None, cmap="viridis", labels: b
         if labels:
             rm = 0.5 * (r0 + r1) if seg != 17 else 0.0
             tm = np.deg2rad(0.5 * (t0 + t1))
-            text = f"{seg}\n" + (fmt.format(val) if np.isfinite(val) else "-")
-            ax.text(rm * np.cos(tm), rm * np.sin(tm), text, ha="center", va="center", fontsize=6)
+            text = (f"{seg}\n" if numbers else "") + (fmt.format(val) if np.isfinite(val) else "-")
+            ax.text(rm * np.cos(tm), rm * np.sin(tm), text, ha="center", va="center", fontsize=6 if numbers else 5.5)
     ax.set_xlim(-1.05, 1.05)
     ax.set_ylim(-1.05, 1.05)
     ax.set_aspect("equal")

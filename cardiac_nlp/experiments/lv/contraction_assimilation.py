@@ -261,17 +261,22 @@ def model_observations(model: ContractionModel, result: AssimilationResult) -> d
     return {"volume_mL": np.array([model.volume.value(w) / 1000.0 for w in states]), "strains": strains}
 
 
-def assimilation_errors(model: ContractionModel, result: AssimilationResult, truth) -> dict:
-    """Table 3.2 measures against a synthetic truth (:class:`~.contraction_synthetic.ContractionTruth`):
-    ``gamma_err`` over the contraction points, ``u_err_mm`` over all points (and over the contraction points
-    only), with per-point lists."""
+def check_truth(model: ContractionModel, truth, n_points: int) -> None:
+    """InputError unless ``truth`` belongs to the mesh of ``model`` and has ``n_points`` time points."""
     nv = model.n_vertices
     if truth.gamma.shape[1] != nv or truth.states.shape[1] != model.mechanics.space.n_dofs:
         raise InputError(f"the truth has {truth.gamma.shape[1]} vertices, the mesh {nv}", field="truth",
                          fix="pass the truth folder written with this mesh")
-    if truth.gamma.shape[0] != result.n_points:
-        raise InputError(f"the truth has {truth.gamma.shape[0]} points, the data {result.n_points}", field="truth",
+    if truth.gamma.shape[0] != n_points:
+        raise InputError(f"the truth has {truth.gamma.shape[0]} points, the data {n_points}", field="truth",
                          fix="pass the truth folder of these measurements")
+
+
+def assimilation_errors(model: ContractionModel, result: AssimilationResult, truth) -> dict:
+    """Table 3.2 measures against a synthetic truth (:class:`~.contraction_synthetic.ContractionTruth`):
+    ``gamma_err`` over the contraction points, ``u_err_mm`` over all points (and over the contraction points
+    only), with per-point lists."""
+    check_truth(model, truth, result.n_points)
     idx = [p.index for p in result.points]
     g = gamma_error(np.array([p.gamma for p in result.points]), truth.gamma[idx], model.segment_average)
     n_u = model.mechanics.space.n_u
@@ -292,4 +297,4 @@ def settings_dict(settings: AssimilationSettings) -> dict[str, Any]:
 
 
 __all__ = ["AssimilationSettings", "AssimilationResult", "PointFit", "assimilate", "fit_point", "model_observations",
-           "assimilation_errors", "misfit_means", "settings_dict", "GAMMA_IPOPT_OPTIONS", "HESSIANS"]
+           "assimilation_errors", "check_truth", "misfit_means", "settings_dict", "GAMMA_IPOPT_OPTIONS", "HESSIANS"]

@@ -52,11 +52,11 @@ def mean_misfits(parts: Sequence[Mapping[str, float]], n_strains: int) -> dict:
     """Eqs. 3.19-3.21 from the objective parts (``strain``, ``volume``, ``regularisation``) of N points."""
     n = len(parts)
     if n == 0:
-        return {"I_strain_mean": 0.0, "I_vol_mean": 0.0, "grad_gamma_sq_mean": 0.0, "points": 0}
+        return {"I_strain_mean": 0.0, "I_vol_mean": 0.0, "grad_gamma_sq_mean": 0.0, "n_points": 0}
     return {"I_strain_mean": float(sum(p["strain"] for p in parts) / (max(n_strains, 1) * n)),
             "I_vol_mean": float(sum(np.sqrt(p["volume"]) for p in parts) / n),
             "grad_gamma_sq_mean": float(sum(p["regularisation"] for p in parts) / n),
-            "points": n}
+            "n_points": n}
 
 
 __all__ = ["segment_means", "gamma_error", "displacement_error", "mean_misfits"]

@@ -160,10 +160,10 @@ def plot_gamma_bullseyes(path, points: Sequence[int], gamma_segments: np.ndarray
         hi = max(hi, float(np.nanmax(truth_segments)))
     sm = None
     for i, k in enumerate(points):
-        sm = draw_bullseye(axes[0, i], gamma_segments[i], vmin=0.0, vmax=hi, fmt="{:.3f}")
+        sm = draw_bullseye(axes[0, i], gamma_segments[i], vmin=0.0, vmax=hi, fmt="{:.3f}", numbers=i == 0)
         axes[0, i].set_title(f"point {k}: fitted", fontsize=9)
         if truth_segments is not None:
-            draw_bullseye(axes[1, i], truth_segments[i], vmin=0.0, vmax=hi, fmt="{:.3f}")
+            draw_bullseye(axes[1, i], truth_segments[i], vmin=0.0, vmax=hi, fmt="{:.3f}", numbers=False)
             axes[1, i].set_title(f"point {k}: true", fontsize=9)
     if sm is not None:
         fig.colorbar(sm, ax=axes.ravel().tolist(), shrink=0.8, label="segment mean of gamma")

@@ -72,7 +72,7 @@ def sweep(model: ContractionModel, meas: LVMeasurements, reference: Assimilation
         rows.append(row)
         if on_value:
             on_value(row)
-    ok = [i for i, r in enumerate(rows) if r["points"] > 0 and not r["failed_points"]]
+    ok = [i for i, r in enumerate(rows) if r["n_points"] > 0 and not r["failed_points"]]
     if which == "alpha":
         x = [rows[i]["I_vol_mean"] for i in ok]
         y = [rows[i]["I_strain_mean"] for i in ok]
