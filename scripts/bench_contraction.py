@@ -16,7 +16,12 @@ Prints, with the machine load (``os.getloadavg``) beside every timing:
   fits), per point IPOPT iterations, and the Table 3.2 errors;
 * with ``--lbfgs-point K``: the same point fitted with L-BFGS instead of Gauss-Newton (iterations, wall).
 
-    PYTHONPATH=. python scripts/bench_contraction.py --size medium --fit --json /tmp/bench_contraction.json
+    PYTHONPATH=. python scripts/bench_contraction.py --size medium --json /tmp/bench.json   # costs only
+    cardiac-nlp lv synthetic --case contraction --size medium --out syn      # the cycle, once
+    PYTHONPATH=. python scripts/bench_contraction.py --data syn --fit --lbfgs-point 4 --json /tmp/bench.json
+
+Without ``--data`` or ``--fit`` the costs are measured at the first contraction point of the synthetic cycle,
+reached by one homotopy from the reference (no other point is simulated).
 """
 from __future__ import annotations
 
@@ -25,6 +30,7 @@ import json
 import os
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -40,6 +46,8 @@ def main(argv=None) -> int:
     ap.add_argument("--noise", action="store_true", help="noisy synthetic data (Table 3.1) for --fit")
     ap.add_argument("--step", type=float, default=0.01, help="max |delta gamma| of the optimiser-like step")
     ap.add_argument("--fd-samples", type=int, default=3, help="FD components actually computed")
+    ap.add_argument("--data", metavar="DIR", help="synthetic data written by 'cardiac-nlp lv synthetic' (instead of "
+                                                  "simulating; needed by --fit unless the cycle is simulated here)")
     ap.add_argument("--fit", action="store_true", help="time the whole 8-point assimilation")
     ap.add_argument("--lbfgs-point", type=int, default=0, help="also fit this point (1-based) with L-BFGS")
     ap.add_argument("--lbfgs-max-iter", type=int, default=200)
@@ -56,20 +64,51 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     geom = {"size": None, "resolution": tuple(int(v) for v in args.resolution.split(","))} if args.resolution \
         else {"size": args.size}
-    syn = cs.synthetic_contraction(noise=args.noise, **geom)
-    model = syn.model
-    out["synthetic_s"] = time.perf_counter() - t0
+    syn = truth = None
+    if args.data:  # a folder written by 'cardiac-nlp lv synthetic'
+        from cardiac_nlp.experiments.lv.data import load_measurements
+        from cardiac_nlp.experiments.lv.model import PAPER2_MATERIAL
+
+        data = Path(args.data)
+        truth = cs.read_truth(data / "truth")
+        material = truth.info.get("material", PAPER2_MATERIAL)
+        model = lv.contraction_model(material=material, spring=truth.info.get("spring_kPa_mm", 1.0),
+                                     mesh_file=str(data / "mesh.vtu"))
+        meas = load_measurements(data / "strains.csv", data / "volumes.csv")
+        n_passive = int(truth.info.get("n_passive", cs.PAPER2_PASSIVE_POINTS))
+        k = n_passive
+        gamma_k, w_k = truth.gamma[k], truth.states[k]
+        setup = f"synthetic data read from {data}"
+    elif args.fit:  # the whole synthetic cycle (8 states)
+        syn = cs.synthetic_contraction(noise=args.noise, **geom)
+        model, meas, n_passive = syn.model, syn.measurements, syn.n_passive
+        truth = cs.ContractionTruth(syn.gamma, syn.states, meas.times, syn.info)
+        material = syn.info["material"]
+        k = n_passive
+        gamma_k, w_k = syn.gamma[k], syn.states[k]
+        setup = "synthetic cycle (8 states)"
+    else:  # only the first contraction state of the synthetic cycle: one homotopy from the reference
+        model = lv.contraction_model(**geom)
+        n_passive = cs.PAPER2_PASSIVE_POINTS
+        k = n_passive
+        gamma_all = cs.wave_gamma(model, len(cs.PAPER2_PRESSURES), n_passive)
+        states, vols, strains = cs.simulate(model, [cs.PAPER2_PRESSURES[k]], gamma_all[k:k + 1])
+        from cardiac_nlp.experiments.lv.data import LVMeasurements
+
+        meas = LVMeasurements(np.arange(1.0, 9.0), np.array(cs.PAPER2_PRESSURES),
+                              np.full(8, np.nan), np.full((8, 17, 3), np.nan))
+        meas.volume_mL[k], meas.strains[k] = vols[0], strains[0]
+        gamma_k, w_k = gamma_all[k], states[0]
+        setup = f"state of point {k + 1} ({cs.PAPER2_PRESSURES[k]} kPa, gamma wave)"
+    out["setup_s"] = time.perf_counter() - t0
     out["n_vertices"] = model.n_vertices
     out["n_dofs"] = model.mechanics.space.n_dofs
     print(f"mesh: {model.n_vertices} vertices, {model.geometry.mesh.n_cells} cells, {out['n_dofs']} dofs; "
-          f"synthetic data {out['synthetic_s']:.1f} s ({load()})", flush=True)
+          f"{setup}: {out['setup_s']:.1f} s ({load()})", flush=True)
 
-    k = syn.n_passive  # first contraction point
-    meas = syn.measurements
     problem = lv.contraction_problem(model, pressure=float(meas.pressure_kPa[k]), volume_mL=float(meas.volume_mL[k]),
                                      strains=meas.strain_vector(k, model.segment_ids))
-    gamma_k = syn.gamma[k]
-    rf = lv.ContractionMisfit(problem, w_start=syn.states[k], start_inputs=problem.inputs(gamma_k))
+    rf = lv.ContractionMisfit(problem, w_start=w_k, start_inputs=problem.inputs(gamma_k))
     rf.eager_gradient = False
     rf(gamma_k)  # the converged state at the truth (a cache hit of the continuation)
     rng = np.random.default_rng(0)
@@ -125,7 +164,9 @@ def main(argv=None) -> int:
 
         j = args.lbfgs_point - 1
         rows = {}
-        prev_gamma, prev_w = syn.gamma[j - 1], syn.states[j - 1]
+        if truth is None:
+            raise SystemExit("--lbfgs-point needs the synthetic cycle: add --fit or --data DIR")
+        prev_gamma, prev_w = truth.gamma[j - 1], truth.states[j - 1]
         for hess in ("gauss-newton", "limited-memory"):
             p = lv.contraction_problem(model, pressure=float(meas.pressure_kPa[j]), volume_mL=float(meas.volume_mL[j]),
                                        strains=meas.strain_vector(j, model.segment_ids))
@@ -141,16 +182,17 @@ def main(argv=None) -> int:
         out["lbfgs_vs_gauss_newton"] = rows
 
     if args.fit:
+        if truth is None:
+            raise SystemExit("--fit needs the synthetic cycle")
         t = time.perf_counter()
 
         def on_point(pf):
             print(f"  point {pf.index + 1}: {pf.iterations} IPOPT iterations, {pf.fit.get('wall_s', 0):.1f} s, "
                   f"I_vol {pf.parts['volume']:.2e}, I_strain {pf.parts['strain']:.2e} ({load()})", flush=True)
 
-        model.set_material(syn.info["material"])
+        model.set_material(material)
         res_fit = ca.assimilate(model, meas, ca.AssimilationSettings(), on_point=on_point)
         wall = time.perf_counter() - t
-        truth = cs.ContractionTruth(syn.gamma, syn.states, meas.times, syn.info)
         errs = ca.assimilation_errors(model, res_fit, truth)
         out.update(fit_wall_s=wall, fit_load_end=os.getloadavg(), errors=errs,
                    iterations=[p.iterations for p in res_fit.points], material=res_fit.material)
