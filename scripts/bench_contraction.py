@@ -12,6 +12,8 @@ Prints, with the machine load (``os.getloadavg``) beside every timing:
 * **Gauss-Newton matrix** -- the 52 residual Jacobian rows by one block back-substitution, J^T J + 2 lam K;
 * **finite differences** -- the one-sided FD gradient it replaces: n_controls forward solves (measured on
   ``--fd-samples`` controls, extrapolated);
+* **Taylor test** -- second-order remainders of the adjoint gradient at that state in a smooth direction
+  (``--taylor-steps``; rates ~2 with one control per vertex);
 * with ``--fit``: the wall time of the whole 8-point synthetic assimilation (passive a, a_f, then 5 gamma
   fits), per point IPOPT iterations, and the Table 3.2 errors;
 * with ``--lbfgs-point K``: the same point fitted with L-BFGS instead of Gauss-Newton (iterations, wall).
@@ -48,6 +50,8 @@ def main(argv=None) -> int:
     ap.add_argument("--fd-samples", type=int, default=3, help="FD components actually computed")
     ap.add_argument("--data", metavar="DIR", help="synthetic data written by 'cardiac-nlp lv synthetic' (instead of "
                                                   "simulating; needed by --fit unless the cycle is simulated here)")
+    ap.add_argument("--taylor-steps", type=int, default=4,
+                    help="Taylor test of the adjoint gradient at the benchmark state (0: skip)")
     ap.add_argument("--fit", action="store_true", help="time the whole 8-point assimilation")
     ap.add_argument("--lbfgs-point", type=int, default=0, help="also fit this point (1-based) with L-BFGS")
     ap.add_argument("--lbfgs-max-iter", type=int, default=200)
@@ -92,7 +96,17 @@ def main(argv=None) -> int:
         n_passive = cs.PAPER2_PASSIVE_POINTS
         k = n_passive
         gamma_all = cs.wave_gamma(model, len(cs.PAPER2_PRESSURES), n_passive)
-        states, vols, strains = cs.simulate(model, [cs.PAPER2_PRESSURES[k]], gamma_all[k:k + 1])
+        # setup only (not timed as a forward solve): long homotopy steps, halved by the solver where needed
+        from cardiac_nlp.mechanics.newton import ContinuationSolver
+
+        pb = model.mechanics
+        solver = ContinuationSolver(pb, max_increment={"gamma": 0.1, "pressure:endo": 2.5}, newton=lv.newton_options())
+        res0 = solver.solve({"gamma": gamma_all[k], "pressure:endo": np.array([cs.PAPER2_PRESSURES[k]])},
+                            pb.zero_state(), model.unloaded_inputs())
+        states = [res0.w.copy()]
+        vols = [model.volume.value(res0.w) / 1000.0]
+        strains = np.full((1, 17, 3), np.nan)
+        strains[0, np.asarray(model.segment_ids) - 1] = model.strain.table(res0.w)
         from cardiac_nlp.experiments.lv.data import LVMeasurements
 
         meas = LVMeasurements(np.arange(1.0, 9.0), np.array(cs.PAPER2_PRESSURES),
@@ -158,6 +172,27 @@ def main(argv=None) -> int:
     out.update(fd_forward_s=fd_one, fd_gradient_s=fd_total, fd_over_adjoint=fd_total / grad_s)
     print(f"finite-difference gradient: {model.n_vertices} x {fd_one:.2f} s = {fd_total / 3600:.2f} h "
           f"({fd_total / grad_s:.0f} x the adjoint gradient) ({load()})", flush=True)
+
+    if args.taylor_steps:
+        from cardiac_nlp.nlp.reduced import taylor_test
+
+        dx = rng.standard_normal(model.n_vertices)
+        for _ in range(20):
+            dx = dx - 0.3 * (K @ dx) / M
+        dx *= args.step / np.abs(dx).max()
+        # away from the optimum (volume 2 % off, strains 0.01 off) so that the first-order term matters
+        p_t = lv.contraction_problem(model, pressure=problem.pressure, volume_mL=problem.V_obs / 1000.0 * 1.02,
+                                     strains=problem.eps_obs + 0.01)
+        rf_t = lv.ContractionMisfit(p_t, w_start=res.w, start_inputs=problem.inputs(gamma_new))
+        rf_t.eager_gradient = False
+        t = time.perf_counter()
+        tt = taylor_test(rf_t, rf_t.gradient(gamma_new), gamma_new, dx, h0=1.0, steps=args.taylor_steps)
+        out.update(taylor={"h": tt.h, "remainders_1": tt.remainders_1, "rates_1": tt.rates_1, "rates_0": tt.rates_0,
+                           "min_rate": tt.min_rate, "n_controls": int(model.n_vertices),
+                           "wall_s": time.perf_counter() - t})
+        print(f"Taylor test of the gamma gradient ({model.n_vertices} controls, |dx| <= {args.step}): remainders "
+              f"{', '.join(f'{r:.2e}' for r in tt.remainders_1)}, rates {', '.join(f'{r:.2f}' for r in tt.rates_1)} "
+              f"(first-order rates {', '.join(f'{r:.2f}' for r in tt.rates_0)}) ({load()})", flush=True)
 
     if args.lbfgs_point:
         from cardiac_nlp.nlp.minimize import minimize
