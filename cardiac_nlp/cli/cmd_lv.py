@@ -322,6 +322,8 @@ def _material(text: str | None) -> dict | None:
 def _contraction_settings(args):
     from cardiac_nlp.experiments.lv.contraction_assimilation import AssimilationSettings
 
+    from .cmd_shear import _ipopt_options  # the same KEY=VALUE parsing as 'shear fit'
+
     for name, lo, hi in (("alpha", 0.0, 1.0), ("gamma_max", 0.0, 1.0)):
         v = getattr(args, name)
         if not (lo <= v <= hi) or (name == "gamma_max" and not 0 < v < 1):
@@ -334,23 +336,7 @@ def _contraction_settings(args):
                                 n_passive=args.passive_points, fit_material=not args.fix_material,
                                 passive_alpha=args.passive_alpha,
                                 material0=_material(args.material), max_gamma_increment=args.gamma_increment,
-                                ipopt=_ipopt_pairs(args.ipopt_option))
-
-
-def _ipopt_pairs(pairs) -> dict:
-    out = {}
-    for text in pairs or []:
-        if "=" not in text:
-            raise InputError(f"--ipopt-option expects KEY=VALUE, got {text!r}", field="ipopt-option")
-        k, v = (t.strip() for t in text.split("=", 1))
-        for conv in (int, float):
-            try:
-                v = conv(v)
-                break
-            except ValueError:
-                continue
-        out[k] = v
-    return out
+                                ipopt=_ipopt_options(args.ipopt_option))
 
 
 def _sweep_points(text: str, contraction_points: list[int]) -> list[int] | None:
