@@ -23,6 +23,7 @@ import resource
 import subprocess
 import sys
 import time
+import tracemalloc
 from pathlib import Path
 
 for _k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
@@ -83,9 +84,12 @@ def lv_worker(iterations: int) -> dict:
     rf.gradient(g0)
     minimize_ipopt(rf, g0, scaling="none", options={"max_iter": 0})  # load IPOPT and MUMPS first
     before = _rss_mb()
+    tracemalloc.start()
     t0 = time.perf_counter()
     res = minimize_ipopt(rf, g0, scaling="none", options={"max_iter": iterations, "tol": 1e-10})
     wall = time.perf_counter() - t0
+    held = _held_by_layer(tracemalloc.take_snapshot())
+    tracemalloc.stop()
     after = _rss_mb()
     gamma = np.asarray(res.params["gamma"])
     return {"controls": problem.n_gamma, "dofs": problem.mechanics.space.n_dofs, "setup_s": setup_s,
@@ -94,8 +98,20 @@ def lv_worker(iterations: int) -> dict:
             "objective_start": f0, "objective_end": res.objective, "wall_s": wall,
             "s_per_evaluation": wall / max(res.evaluations, 1), "rss_before_mb": before, "rss_after_mb": after,
             "growth_mb": after - before, "dense_matrix_mb": 8.0 * problem.n_gamma ** 2 / 2 ** 20,
+            "held_mb_by_layer": held,
             "gamma_range": [float(gamma.min()), float(gamma.max())],
             "gamma_err_vs_truth": float(np.abs(gamma - problem.gamma_true).max()), "status": res.status}
+
+
+def _held_by_layer(snapshot) -> dict:
+    """Python-heap memory still held after the fit (numpy arrays included), in MB, by package layer of the
+    line that allocated it: what the optimisation layer keeps versus the forward model's caches."""
+    out: dict[str, float] = {}
+    for stat in snapshot.statistics("filename"):
+        name = stat.traceback[0].filename.replace("\\", "/")
+        layer = name.split("cardiac_nlp/")[1].split("/")[0] if "cardiac_nlp/" in name else "other"
+        out[layer] = out.get(layer, 0.0) + stat.size / 2 ** 20
+    return {k: round(v, 2) for k, v in sorted(out.items(), key=lambda kv: -kv[1])}
 
 
 def run_child(args: list[str]) -> dict:
