@@ -574,7 +574,8 @@ def _register_fit_contraction(sub) -> None:
     _add_contraction_mesh_options(p, size_default="medium")
     m = p.add_argument_group("model and estimation")
     m.add_argument("--alpha", type=float, default=0.8, help="strain-volume weight alpha (eq. 3.14; default 0.8)")
-    m.add_argument("--lam", type=float, default=0.01, help="gradient regularisation lambda (eq. 3.16; default 0.01)")
+    m.add_argument("--lam", type=float, default=0.01, help="gradient regularisation lambda (eq. 3.16; ||Grad gamma||^2 with lengths in mm; "
+                                                     "default 0.01; see --sweep lam for the L-corner)")
     m.add_argument("--gamma", default="regional",
                    help="regional (one gamma per vertex, default), global (one per point) or both (and compare)")
     m.add_argument("--gamma-max", type=float, default=0.9, help="upper bound of gamma (default 0.9)")
