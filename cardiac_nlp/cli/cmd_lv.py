@@ -435,6 +435,9 @@ def fit_contraction_handler(args, ctx) -> dict:
             log.info("point %d (p = %.3g kPa): I_vol %.3e, I_strain %.3e, |grad gamma|^2 %.3e, %d IPOPT iterations, "
                      "%.1f s", pf.index + 1, pf.pressure, pf.parts["volume"], pf.parts["strain"],
                      pf.parts["regularisation"], pf.iterations, pf.fit.get("wall_s", 0.0))
+            if pf.fit.get("success") is False:
+                log.warning("point %d: IPOPT stopped without convergence (%s); its gamma is the last iterate",
+                            pf.index + 1, pf.fit.get("message", "?"))
 
         reps = ["regional", "global"] if args.gamma == "both" else [args.gamma]
         results = {}
