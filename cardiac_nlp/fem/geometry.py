@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..mesh.tetmesh import TetMesh
+from . import native
 from .basis import p1_values, p2_gradients, p2_values
 from .quadrature import tet_rule, tri_rule
 
@@ -26,7 +27,7 @@ class CellQuadrature:
         invJ = np.linalg.inv(Jc)
         self.dx = w[None, :] * np.abs(self.detJ)[:, None]  # (nc, nq)
         dref = p2_gradients(xi)  # (nq, 10, 3)
-        self.dN = np.einsum("qaj,cjk->cqak", dref, invJ, optimize=True)  # (nc, nq, 10, 3)
+        self.dN = np.ascontiguousarray(np.einsum("qaj,cjk->cqak", dref, invJ, optimize=True))  # (nc, nq, 10, 3)
         self.N2 = p2_values(xi)  # (nq, 10)
         self.N1 = p1_values(xi)  # (nq, 4)
         self.points = np.einsum("qa,cak->cqk", self.N1, P)  # (nc, nq, 3)
@@ -39,8 +40,22 @@ class CellQuadrature:
 
     def gradient(self, nodal_u: np.ndarray) -> np.ndarray:
         """Grad u at all points (nc, nq, 3, 3) from nodal P2 displacements (n_nodes, 3)."""
+        nc = self.dx.shape[0]
+        out = native.point_state(self.cell_nodes, self.cells, self.dN, self.N1, nodal_u,
+                                 np.zeros(int(self.cells.max()) + 1 if self.cells.size else 0))
+        if out is not None:
+            return (out[0] - np.eye(3)).reshape(nc, self.nq, 3, 3)
         ue = nodal_u[self.cell_nodes]  # (nc, 10, 3)
         return np.einsum("cai,cqaj->cqij", ue, self.dN, optimize=True)
+
+    def deformation_gradient_and_p1(self, nodal_u: np.ndarray, vertex_p: np.ndarray):
+        """(F = I + grad u (nc*nq, 3, 3), p (nc*nq,)) at all points: the state at the points in one pass."""
+        out = native.point_state(self.cell_nodes, self.cells, self.dN, self.N1, nodal_u, vertex_p)
+        if out is not None:
+            return out
+        ue = nodal_u[self.cell_nodes]
+        F = np.einsum("cai,cqaj->cqij", ue, self.dN, optimize=True).reshape(-1, 3, 3) + np.eye(3)
+        return F, self.p1_at_points(vertex_p).reshape(-1)
 
     def p1_at_points(self, vertex_values: np.ndarray) -> np.ndarray:
         """Values at points (nc, nq, ...) of a P1 field given at vertices (nv, ...)."""

@@ -60,8 +60,8 @@ class HolzapfelOgden(MaterialLaw):
         I4s = _dot(s, ca.mtimes(C, s))
         I8fs = _dot(f, ca.mtimes(C, s))
         psi = _exp_term(m["a"], m["b"], I1 - 3)
-        psi += ca.if_else(I4f > 1, _exp_term(m["a_f"], m["b_f"], (I4f - 1) ** 2), 0)
-        psi += ca.if_else(I4s > 1, _exp_term(m["a_s"], m["b_s"], (I4s - 1) ** 2), 0)
+        psi += ca.if_else(I4f >= 1, _exp_term(m["a_f"], m["b_f"], (I4f - 1) ** 2), 0)
+        psi += ca.if_else(I4s >= 1, _exp_term(m["a_s"], m["b_s"], (I4s - 1) ** 2), 0)
         psi += _exp_term(m["a_fs"], m["b_fs"], I8fs ** 2)
         return psi
 
@@ -76,7 +76,7 @@ class HolzapfelOgdenTI(MaterialLaw):
         I1 = ca.trace(C)
         I4f = _dot(f, ca.mtimes(C, f))
         psi = _exp_term(m["a"], m["b"], I1 - 3)
-        psi += ca.if_else(I4f > 1, _exp_term(m["a_f"], m["b_f"], (I4f - 1) ** 2), 0)
+        psi += ca.if_else(I4f >= 1, _exp_term(m["a_f"], m["b_f"], (I4f - 1) ** 2), 0)
         return psi
 
 

@@ -7,6 +7,7 @@ loads: fastest measured here, see ``scripts/bench_forward.py``), SciPy SuperLU (
 """
 from __future__ import annotations
 
+import ctypes
 import os
 
 import numpy as np
@@ -22,6 +23,11 @@ class Factorization:
     def __init__(self, A: sp.csr_matrix):
         self.matrix = A
         self.n_solves = 0
+
+    @property
+    def current(self) -> bool:
+        """True while solves need no new factorisation (always, except for a superseded PARDISO one)."""
+        return True
 
     def solve(self, b: np.ndarray) -> np.ndarray:  # pragma: no cover - interface
         raise NotImplementedError
@@ -49,80 +55,188 @@ class SuperLUFactorization(Factorization):
         return self._lu.solve(np.asarray(b, float), trans="T")
 
 
-class _PardisoHandle:
-    """One PARDISO instance: symbolic analysis (phase 11) once per sparsity pattern, numeric phase 22 per matrix.
+class _MKLPardiso:
+    """MKL PARDISO called directly through ctypes on a fixed CSR pattern (0-based int32, no per-call copies).
 
-    Factorisations made through the same handle share its memory, so a handle holds one numeric factorisation
-    at a time; :class:`PardisoFactorization` notices when it has been superseded and re-factorises privately.
+    Phase 11 (ordering and symbolic factorisation) runs once per pattern; :meth:`factorize` runs the numeric
+    phase 22 on new values and :meth:`solve` the phase 33 substitutions.  Settings: METIS nested dissection,
+    pivot perturbation 1e-13 (non-symmetric, with scaling and weighted matching) or 1e-8 (symmetric
+    indefinite, Bunch-Kaufman pivoting), automatic iterative refinement when pivots were perturbed.  The MKL
+    library is the one pypardiso finds.
     """
 
-    def __init__(self, A: sp.csr_matrix, mtype: int):
-        import pypardiso
-        self.s = pypardiso.PyPardisoSolver(mtype=mtype)
+    _lib = None
+
+    @classmethod
+    def library(cls):
+        if cls._lib is None:
+            import pypardiso
+            lib = pypardiso.PyPardisoSolver().libmkl
+            fn = lib.pardiso
+            P = ctypes.POINTER
+            fn.argtypes = [P(ctypes.c_int64), P(ctypes.c_int32), P(ctypes.c_int32), P(ctypes.c_int32),
+                           P(ctypes.c_int32), P(ctypes.c_int32), ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p,
+                           ctypes.c_void_p, P(ctypes.c_int32), ctypes.c_void_p, P(ctypes.c_int32), ctypes.c_void_p,
+                           ctypes.c_void_p, P(ctypes.c_int32)]
+            fn.restype = None
+            cls._lib = fn
+        return cls._lib
+
+    def __init__(self, indptr: np.ndarray, indices: np.ndarray, mtype: int, data: np.ndarray):
+        self.fn = self.library()
         self.mtype = mtype
-        self.s._check_A(A)
-        self.indptr = A.indptr.copy()
-        self.indices = A.indices.copy()
+        self.n = len(indptr) - 1
+        self.indptr = np.ascontiguousarray(indptr, dtype=np.int32)
+        self.indices = np.ascontiguousarray(indices, dtype=np.int32)
+        self.pt = np.zeros(64, dtype=np.int64)
+        ip = np.zeros(64, dtype=np.int32)
+        ip[0] = 1  # user settings below
+        ip[1] = 2  # METIS nested dissection
+        ip[9] = 13 if mtype == 11 else 8  # pivot perturbation 10^-iparm[9]
+        ip[10] = ip[12] = 1 if mtype == 11 else 0  # scaling and weighted matching (non-symmetric)
+        ip[17] = -1  # report nnz of the factors
+        ip[20] = 1  # Bunch-Kaufman pivoting (symmetric indefinite)
+        ip[34] = 1  # zero-based indices
+        self.iparm = ip
+        self.perm = np.zeros(max(self.n, 1), dtype=np.int32)
         self.generation = 0
-        self._run(11, A, np.zeros((A.shape[0], 1)))
+        self._alive = False
+        # the analysis reads the values too (weighted matching and scaling of the non-symmetric case)
+        self._data = np.ascontiguousarray(data, dtype=float)
+        if not np.all(np.isfinite(self._data)):
+            raise SolverError("tangent matrix has NaN or infinite entries")
+        z = np.zeros(1)
+        self._call(11, self._data, z, z, 1)
+        self._alive = True
 
-    def matches(self, A) -> bool:
-        return (A.indptr.shape == self.indptr.shape and A.indices.shape == self.indices.shape
-                and np.array_equal(A.indptr, self.indptr) and np.array_equal(A.indices, self.indices))
+    def _call(self, phase: int, data, b, x, nrhs: int):
+        err = ctypes.c_int32(0)
+        one = ctypes.c_int32(1)
+        self.fn(self.pt.ctypes.data_as(ctypes.POINTER(ctypes.c_int64)), ctypes.byref(one), ctypes.byref(one),
+                ctypes.byref(ctypes.c_int32(self.mtype)), ctypes.byref(ctypes.c_int32(phase)),
+                ctypes.byref(ctypes.c_int32(self.n)), None if data is None else data.ctypes.data,
+                self.indptr.ctypes.data, self.indices.ctypes.data, self.perm.ctypes.data,
+                ctypes.byref(ctypes.c_int32(nrhs)), self.iparm.ctypes.data, ctypes.byref(ctypes.c_int32(0)),
+                b.ctypes.data, x.ctypes.data, ctypes.byref(err))
+        if err.value != 0:
+            raise SolverError(f"PARDISO phase {phase} failed (error {err.value}{_PARDISO_ERRORS.get(err.value, '')})")
 
-    def _run(self, phase, A, b, transpose=False):
-        self.s.set_phase(phase)
-        self.s.set_iparm(12, 2 if transpose else 0)
-        try:
-            return self.s._call_pardiso(A, np.asfortranarray(b))
-        except Exception as exc:
-            raise SolverError(f"PARDISO phase {phase} failed ({exc})") from exc
+    def matches(self, indptr, indices) -> bool:
+        if indices is self.indices or (indices.base is not None and indices.base is self.indices.base):
+            return indptr.shape == self.indptr.shape
+        return (indptr.shape == self.indptr.shape and indices.shape == self.indices.shape
+                and np.array_equal(indptr, self.indptr) and np.array_equal(indices, self.indices))
 
-    def factorize(self, A) -> int:
-        self._run(22, A, np.zeros((A.shape[0], 1)))
+    def factorize(self, data: np.ndarray) -> int:
+        data = np.ascontiguousarray(data, dtype=float)
+        if not np.all(np.isfinite(data)):
+            raise SolverError("tangent matrix has NaN or infinite entries")
+        z = np.zeros(1)
+        self._call(22, data, z, z, 1)
+        self._data = data  # PARDISO's iterative refinement reads the matrix during phase 33
         self.generation += 1
         return self.generation
 
-    def __del__(self):
+    def solve(self, b: np.ndarray, transpose: bool = False) -> np.ndarray:
+        b = np.asarray(b, dtype=float)
+        nrhs = 1 if b.ndim == 1 else b.shape[1]
+        bf = np.asfortranarray(b)
+        x = np.zeros_like(bf, order="F")
+        self.iparm[11] = 2 if transpose else 0
         try:
-            self.s.free_memory(everything=True)
-        except Exception:
-            pass
+            self._call(33, self._data, bf, x, nrhs)
+        finally:
+            self.iparm[11] = 0
+        return np.ascontiguousarray(x)
+
+    def __del__(self):
+        if getattr(self, "_alive", False):
+            try:
+                z = np.zeros(1)
+                self._call(-1, None, z, z, 1)
+            except Exception:
+                pass
+
+
+_PARDISO_ERRORS = {-1: ": input inconsistent", -2: ": not enough memory", -3: ": reordering problem",
+                   -4: ": zero pivot, numerical factorization or iterative refinement problem",
+                   -7: ": diagonal matrix is singular", -8: ": 32-bit integer overflow problem"}
+
+
+class _PatternHandle:
+    """One PARDISO instance per sparsity pattern (and matrix type), shared by the factorisations of the
+    successive tangents of a Newton solve; for symmetric matrices it also holds the positions of the upper
+    triangle in the full CSR data."""
+
+    def __init__(self, A: sp.csr_matrix, mtype: int):
+        self.mtype = mtype
+        self.full_indptr = A.indptr
+        self.full_indices = A.indices
+        if mtype == -2:
+            rows = np.repeat(np.arange(A.shape[0], dtype=np.int32), np.diff(A.indptr))
+            upper = A.indices >= rows
+            self.upper = np.flatnonzero(upper)
+            indptr = np.concatenate([[0], np.cumsum(np.bincount(rows[upper], minlength=A.shape[0]))])
+            self.solver = _MKLPardiso(indptr, A.indices[self.upper], mtype, A.data[self.upper])
+        else:
+            self.upper = None
+            self.solver = _MKLPardiso(A.indptr, A.indices, mtype, A.data)
+
+    def matches(self, A) -> bool:
+        if A.indices is self.full_indices and A.indptr is self.full_indptr:
+            return True
+        return (A.indptr.shape == self.full_indptr.shape and A.indices.shape == self.full_indices.shape
+                and np.array_equal(A.indptr, self.full_indptr) and np.array_equal(A.indices, self.full_indices))
+
+    def values(self, A) -> np.ndarray:
+        return A.data if self.upper is None else A.data[self.upper]
+
+    def factorize(self, A) -> int:
+        return self.solver.factorize(self.values(A))
+
+    @property
+    def generation(self) -> int:
+        return self.solver.generation
 
 
 class PardisoFactorization(Factorization):
-    """MKL PARDISO via pypardiso's ctypes binding: real non-symmetric (mtype 11) or, for symmetric tangents,
-    symmetric indefinite (mtype -2, upper triangle)."""
+    """MKL PARDISO: real non-symmetric (mtype 11) or, for symmetric tangents, symmetric indefinite (mtype -2,
+    upper triangle).  Factorisations of matrices with the same pattern share one symbolic analysis; the handle
+    holds one numeric factorisation at a time, so a factorisation that has been superseded by a later one
+    re-factorises privately when it is used again (e.g. by an adjoint solve after another Newton solve)."""
     method = "pardiso"
-    _handles: dict[tuple[int, int], _PardisoHandle] = {}
+    _handles: dict[tuple[int, int], _PatternHandle] = {}
 
     def __init__(self, A, symmetric: bool = False):
+        A = A if isinstance(A, sp.csr_matrix) else sp.csr_matrix(A)
+        if not A.has_sorted_indices:
+            A = A.sorted_indices()
         super().__init__(A)
-        A = sp.csr_matrix(A)
-        A.sort_indices()
-        self.matrix = A
         self.symmetric = symmetric
-        self._A = sp.triu(A, format="csr") if symmetric else A
-        self._A.sort_indices()
         mtype = -2 if symmetric else 11
         key = (mtype, A.shape[0])
         h = self._handles.get(key)
-        if h is None or not h.matches(self._A):
-            h = _PardisoHandle(self._A, mtype)
+        if h is None or not h.matches(A):
+            h = _PatternHandle(A, mtype)
             self._handles[key] = h
         self._h = h
-        self._gen = h.factorize(self._A)
+        self._gen = h.factorize(A)
 
-    def _handle(self) -> _PardisoHandle:
+    @property
+    def current(self) -> bool:
+        return self._h.generation == self._gen
+
+    def _handle(self) -> _PatternHandle:
         if self._h.generation != self._gen:  # superseded by a later factorisation: take a private handle
-            self._h = _PardisoHandle(self._A, self._h.mtype)
-            self._gen = self._h.factorize(self._A)
+            self._h = _PatternHandle(self.matrix, self._h.mtype)
+            self._gen = self._h.factorize(self.matrix)
         return self._h
 
     def _solve(self, b, transpose: bool):
         self.n_solves += 1
         b = np.asarray(b, float)
-        x = self._handle()._run(33, self._A, b.reshape(b.shape[0], -1), transpose and not self.symmetric)
+        x = self._handle().solver.solve(b.reshape(b.shape[0], -1) if b.ndim > 1 else b,
+                                        transpose and not self.symmetric)
         return x.reshape(b.shape)
 
     def solve(self, b):
@@ -185,7 +299,7 @@ def factorize(A: sp.spmatrix, method: str | None = None, symmetric: bool = False
     if not available(method):
         method = "superlu"
     if method == "pardiso":
-        return PardisoFactorization(sp.csr_matrix(A), symmetric=symmetric)
+        return PardisoFactorization(A, symmetric=symmetric)
     return BACKENDS[method](sp.csr_matrix(A))
 
 

@@ -1,12 +1,41 @@
-"""Newton's method with line search and load/homotopy continuation (thesis Algorithm 1).
+"""Newton's method with a globalised step and load/homotopy continuation with a predictor (thesis Algorithm 1).
 
-* :func:`newton_solve` -- Newton on the free dofs with backtracking on the residual norm; rejects steps that
-  invert elements (J <= 0) or produce NaN; keeps the last factorisation for reuse (the adjoint).
-* :class:`ContinuationSolver` -- moves any inputs (pressure, gamma field, Dirichlet values, material parameters)
-  from their current to target values in M = ceil(max|Delta| / delta_max) equal increments (Algorithm 1), halving
-  the increment on failure instead of giving up, with a cache of converged states keyed by the inputs.
-  Failure after ``max_halvings`` ends in :class:`~cardiac_nlp.errors.ConvergenceError`, which optimisers turn into
-  an "infeasible point".
+* :func:`newton_solve` -- Newton on the free dofs.  Every iteration is one evaluation of the residual with the
+  point tangents, one assembly of K into the problem's fixed pattern, one numeric refactorisation (the symbolic
+  analysis is reused) and one solve; a trial state is evaluated once and, when accepted, its point tangents
+  give the next K, so the line search costs nothing while full steps are taken.  Steps that invert elements
+  (J <= 0 at a quadrature point) or produce NaN are shortened; the last factorisation is kept for reuse (the
+  adjoint, the continuation predictor) and the tangent at the returned state is assembled on demand.
+* :class:`ContinuationSolver` -- moves any inputs (pressure, gamma field, Dirichlet values, material
+  parameters) from their current to target values in M = ceil(max|Delta| / delta_max) equal increments
+  (Algorithm 1), predicting each new state from the last one, halving the increment on failure instead of
+  giving up, with a cache of converged states keyed by the inputs.  Failure after ``max_halvings`` ends in
+  :class:`~cardiac_nlp.errors.ConvergenceError`, which optimisers turn into an "infeasible point".
+
+Globalisation (``NewtonOptions.merit``).  The incompressible problem is a saddle point: the state w = (u, p)
+makes the Lagrangian  L = int psi(F) + p (J - 1)  stationary, not minimal, so L is no merit function (the
+Newton direction need not descend on it, and L is linear in p).  The residual norm ||R|| is a merit for any
+Newton direction, but it adds displacement rows (mN) to pressure rows (mm^3) and, far from the solution, it
+grows along Newton steps that do converge (the beam's first step, strongly stiffening exponential laws), so a
+monotone test on it backtracks steps that were good: Newton crawls.  The default merit ``"natural"`` therefore
+accepts a step of length lambda when either
+
+  1. the residual decreases sufficiently: ||R(w + lambda dw)|| <= (1 - 1e-4 lambda) ||R(w)||  (no extra cost), or
+  2. the natural monotonicity test of affine-covariant Newton methods (Deuflhard 2004, NLEQ-ERR) holds:
+     the simplified Newton correction  dw_bar = -K(w)^{-1} R(w + lambda dw), one extra solve with the
+     factorisation at hand, is shorter than the Newton correction,  ||dw_bar|| <= (1 - lambda/4) ||dw||.
+
+Test 2 measures the step in the state space, where it is invariant to the scaling of the equations; the norm
+weighs the displacement and the pressure blocks by the size of their Newton corrections, so it is also free of
+units.  A rejected step is shortened to Deuflhard's estimate lambda' = lambda^2 ||dw|| / (2 ||dw_bar - (1 -
+lambda) dw||), kept in [lambda/10, lambda/2], and the next iteration starts from the damping predicted from
+the last one.  ``merit="residual"`` is the plain monotone backtracking on ||R||; ``line_search=False``
+accepts every admissible step (J > 0 and finite), halving only steps that invert elements.
+
+Predictor (``ContinuationSolver(predictor=...)``).  ``"tangent"`` (default): the Euler predictor
+w + dw_pred, K dw_pred = -(R(w; new loads) + K_FD Delta w_D), solved with the factorisation of the last Newton
+iteration (one solve, no new factorisation), which also lifts new Dirichlet values into the interior;
+``"secant"``: linear extrapolation through the last two converged states; ``"none"``: the last state.
 """
 from __future__ import annotations
 
@@ -19,11 +48,14 @@ from typing import Mapping
 
 import numpy as np
 
-from ..errors import ConvergenceError, SolverError
+from ..errors import ConvergenceError, InputError, SolverError
 from .linear_solver import Factorization, factorize
-from .problem import Inputs, MechanicsProblem
+from .problem import Inputs, Linearization, MechanicsProblem
 
 log = logging.getLogger(__name__)
+
+MERITS = ("natural", "residual")
+PREDICTORS = ("tangent", "secant", "none")
 
 
 @dataclass
@@ -34,6 +66,12 @@ class NewtonOptions:
     line_search: bool = True
     max_backtracks: int = 10
     linear_solver: str | None = None
+    #: step acceptance: "natural" (residual decrease or natural monotonicity) or "residual" (monotone ||R||)
+    merit: str = "natural"
+
+    def __post_init__(self):
+        if self.merit not in MERITS:
+            raise InputError(f"unknown Newton merit '{self.merit}'", field="merit", fix=f"choose {' or '.join(MERITS)}")
 
 
 @dataclass
@@ -44,6 +82,35 @@ class NewtonResult:
     residual_norm: float
     history: list = field(default_factory=list)
     factorization: Factorization | None = None  # of K at the state before the last update
+    #: residual evaluations (line-search trials included) and the accepted damping factor of each iteration
+    evaluations: int = 0
+    damping: list = field(default_factory=list)
+    linearization: Linearization | None = field(default=None, repr=False)
+
+    @property
+    def tangent(self):
+        """K_FF at the returned state (assembled on first use from the last evaluation)."""
+        K = self.__dict__.get("_tangent")
+        if K is None and self.linearization is not None:
+            K = self.linearization.tangent()
+            self.linearization.release_point_data()
+            self.__dict__["_tangent"] = K
+        return K
+
+    @tangent.setter
+    def tangent(self, K):
+        self.__dict__["_tangent"] = K
+
+
+def _block_weights(problem: MechanicsProblem, dw: np.ndarray) -> np.ndarray:
+    """Weights of the free dofs making the displacement and pressure blocks of ``dw`` equally long."""
+    is_p = problem.free >= problem.space.n_u
+    wts = np.empty(dw.size)
+    for mask in (~is_p, is_p):
+        if mask.any():
+            nb = float(np.linalg.norm(dw[mask]))
+            wts[mask] = 1.0 / nb if nb > 0 else 1.0
+    return wts
 
 
 def newton_solve(problem: MechanicsProblem, w0: np.ndarray, inputs: Inputs | None = None,
@@ -53,71 +120,139 @@ def newton_solve(problem: MechanicsProblem, w0: np.ndarray, inputs: Inputs | Non
     free = problem.free
     w = np.array(w0, float, copy=True)
     it = 0
+    n_eval = 0
+    damping: list[float] = []
+    fac = None
     target = problem.apply_dirichlet(w, inputs)
-    jump = target[problem.constrained] - w[problem.constrained]
-    if jump.size and np.any(jump != 0):
+    jump = target - w
+    lin = None
+    if np.any(jump != 0):
         # first Newton step with the Dirichlet increment lifted into the interior (avoids inverted elements)
-        w = _lifted_step(problem, w, target, jump, inputs, opt)
         it = 1
-        if w is None:
-            return NewtonResult(target, False, 1, float("inf"), [])
-    R, K = problem.residual_and_tangent(w, inputs)
+        lifted = _lifted_step(problem, w, target, jump, inputs, opt)
+        n_eval += 1
+        if lifted is None:
+            return NewtonResult(target, False, 1, float("inf"), [], evaluations=n_eval)
+        w, fac = lifted
+        damping.append(1.0)
+    lin = problem.evaluate(w, inputs)
+    n_eval += 1
+    R = lin.residual
     r0 = rn = float(np.linalg.norm(R))
     history = [rn]
-    fac = None
-    if not np.isfinite(rn):
-        return NewtonResult(w, False, it, rn, history)
-    while rn > max(opt.atol, opt.rtol * r0) and it < opt.max_iter:
+    if not np.isfinite(rn) or lin.min_jacobian <= 0:
+        return NewtonResult(w, False, it, rn, history, fac, n_eval, damping)
+    tol = max(opt.atol, opt.rtol * r0)
+    last = None  # (dw, dw_bar, lambda) of a damped previous iteration, for the a-priori damping estimate
+    while rn > tol and it < opt.max_iter:
         it += 1
         try:
-            fac = factorize(K, opt.linear_solver, symmetric=problem.symmetric_tangent)
+            fac = factorize(lin.tangent(), opt.linear_solver, symmetric=problem.symmetric_tangent)
             dw = -fac.solve(R)
         except SolverError as exc:
             log.debug("linear solve failed: %s", exc)
-            return NewtonResult(w, False, it, rn, history, fac)
+            return NewtonResult(w, False, it, rn, history, fac, n_eval, damping)
         if not np.all(np.isfinite(dw)):
-            return NewtonResult(w, False, it, rn, history, fac)
-        alpha = 1.0
-        for _ in range(opt.max_backtracks + 1):
-            w_try = w.copy()
-            w_try[free] += alpha * dw
-            ok = problem.min_jacobian(w_try) > 0
-            if ok:
-                R_try = problem.residual(w_try, inputs)
-                rn_try = float(np.linalg.norm(R_try))
-                ok = np.isfinite(rn_try) and (not opt.line_search or rn_try < (1 - 1e-4 * alpha) * rn
-                                              or rn_try < opt.atol)
-            if ok:
-                break
-            alpha *= 0.5
-        else:
-            return NewtonResult(w, False, it, rn, history, fac)
-        w = w_try
-        R, K = problem.residual_and_tangent(w, inputs)
+            return NewtonResult(w, False, it, rn, history, fac, n_eval, damping)
+        lin.release_point_data()
+        lam0 = 1.0
+        if last is not None:  # Deuflhard: lambda_0 = min(1, ||dw_k-1|| ||dw_bar_k|| lambda_k-1 / (||dw_bar_k - dw_k|| ||dw_k||))
+            dw_prev, dw_bar, lam_prev = last
+            wts = _block_weights(problem, dw)
+            den = float(np.linalg.norm(wts * (dw_bar - dw))) * float(np.linalg.norm(wts * dw))
+            num = float(np.linalg.norm(wts * dw_prev)) * float(np.linalg.norm(wts * dw_bar)) * lam_prev
+            lam0 = min(1.0, max(num / den if den > 0 else 1.0, lam_prev / 10, 1e-3))
+        step = _line_search(problem, w, dw, R, rn, fac, inputs, opt, lam0)
+        n_eval += step.evaluations
+        if step.linearization is None:
+            return NewtonResult(w, False, it, rn, history, fac, n_eval, damping)
+        lam = step.lam
+        damping.append(lam)
+        w, lin = step.w, step.linearization
+        R = lin.residual
         rn = float(np.linalg.norm(R))
         history.append(rn)
-    converged = rn <= max(opt.atol, opt.rtol * r0)
-    res = NewtonResult(w, converged, it, rn, history, fac)
-    res.tangent = K  # tangent at the returned state (assembled for the convergence test anyway)
-    return res
+        last = (dw, step.dw_bar, lam) if lam < 1.0 and step.dw_bar is not None else None
+    converged = rn <= tol
+    return NewtonResult(w, converged, it, rn, history, fac, n_eval, damping, linearization=lin)
+
+
+@dataclass
+class _Step:
+    w: np.ndarray | None
+    linearization: Linearization | None
+    lam: float
+    evaluations: int
+    dw_bar: np.ndarray | None = None  # simplified Newton correction at the accepted state, if computed
+
+
+def _line_search(problem: MechanicsProblem, w, dw, R, rn, fac: Factorization, inputs, opt: NewtonOptions,
+                 lam0: float) -> _Step:
+    """Shorten the Newton step dw until the trial state is admissible and (with a line search) acceptable."""
+    free = problem.free
+    lam = min(1.0, lam0)
+    weights = None
+    n = 0
+    for _ in range(opt.max_backtracks + 1):
+        w_try = w.copy()
+        w_try[free] += lam * dw
+        lin = problem.evaluate(w_try, inputs)
+        n += 1
+        if not lin.admissible:
+            lam *= 0.5
+            continue
+        if not opt.line_search:
+            return _Step(w_try, lin, lam, n)
+        rn_try = float(np.linalg.norm(lin.residual))
+        decrease = rn_try <= (1 - 1e-4 * lam) * rn or rn_try < opt.atol
+        if opt.merit == "residual":
+            if decrease:
+                return _Step(w_try, lin, lam, n)
+            lam *= 0.5
+            continue
+        if decrease and lam == 1.0:
+            return _Step(w_try, lin, lam, n)
+        # natural monotonicity: simplified Newton correction with the factorisation at hand
+        try:
+            dw_bar = -fac.solve(lin.residual)
+        except SolverError:
+            dw_bar = None
+        if dw_bar is None or not np.all(np.isfinite(dw_bar)):
+            if decrease:
+                return _Step(w_try, lin, lam, n)
+            lam *= 0.5
+            continue
+        if weights is None:
+            weights = _block_weights(problem, dw)
+        n_dw = float(np.linalg.norm(weights * dw))
+        theta = float(np.linalg.norm(weights * dw_bar)) / n_dw
+        dev = float(np.linalg.norm(weights * (dw_bar - (1 - lam) * dw)))
+        mu = 0.5 * n_dw * lam * lam / dev if dev > 0 else math.inf  # Deuflhard's damping estimate
+        if decrease or theta <= 1 - lam / 4:
+            return _Step(w_try, lin, lam, n, dw_bar)
+        lam = min(max(mu, lam / 10), lam / 2)
+    return _Step(None, None, lam, n)
 
 
 def _lifted_step(problem: MechanicsProblem, w, target, jump, inputs, opt: NewtonOptions):
-    """w + dw with dw_D = jump and K_FF dw_F = -R_F - K_FD jump (None if the step inverts elements)."""
-    free, cons = problem.free, problem.constrained
-    K = problem.tangent_full(w, inputs)
-    R = problem.residual(w, inputs, full=True)
-    KF = K[free]
-    rhs = -R[free] - KF[:, cons] @ jump
+    """(w + dw, factorisation) with dw_D = jump and K_FF dw_F = -R_F - K_FD jump (None if the step inverts
+    elements or the solve fails).  K_FF comes from the problem's fixed pattern, K_FD jump from the point
+    tangents without assembling the constrained columns."""
+    free = problem.free
+    lin = problem.evaluate(w, inputs)
+    if not lin.admissible:
+        return None
+    rhs = -(lin.residual + lin.tangent_action(jump)[free])
     try:
-        dwF = factorize(KF[:, free], opt.linear_solver, symmetric=problem.symmetric_tangent).solve(rhs)
+        fac = factorize(lin.tangent(), opt.linear_solver, symmetric=problem.symmetric_tangent)
+        dwF = fac.solve(rhs)
     except SolverError:
         return None
     out = target.copy()
     out[free] = w[free] + dwF
     if not np.all(np.isfinite(out)) or problem.min_jacobian(out) <= 0:
         return None
-    return out
+    return out, fac
 
 
 def _input_key(inputs: Mapping[str, np.ndarray]) -> str:
@@ -128,19 +263,54 @@ def _input_key(inputs: Mapping[str, np.ndarray]) -> str:
     return h.hexdigest()
 
 
+def tangent_predictor(problem: MechanicsProblem, w: np.ndarray, inputs: Inputs,
+                      factorization: Factorization) -> np.ndarray | None:
+    """Euler predictor of the equilibrium at ``inputs`` from the equilibrium ``w`` at other inputs.
+
+    dw_D is the change of the Dirichlet values and K dw_F = -(R_F(w; inputs) + K_FD dw_D), solved with
+    ``factorization`` (of a tangent near w, e.g. Newton's last).  None if the factorisation is no longer
+    held, the solve fails or the predicted state inverts elements.
+    """
+    if factorization is None or not factorization.current:
+        return None
+    free = problem.free
+    target = problem.apply_dirichlet(w, inputs)
+    jump = target - w
+    moved = bool(np.any(jump != 0))
+    lin = problem.evaluate(w, inputs, tangent=moved)
+    if not lin.admissible:
+        return None
+    rhs = lin.residual + lin.tangent_action(jump)[free] if moved else lin.residual
+    try:
+        dw = factorization.solve(-rhs)
+    except SolverError:
+        return None
+    out = target.copy()
+    out[free] = w[free] + dw
+    if not np.all(np.isfinite(out)) or problem.min_jacobian(out) <= 0:
+        return None
+    return out
+
+
 class ContinuationSolver:
-    """Homotopy Newton solver with capped increments, halving on failure and a converged-state cache."""
+    """Homotopy Newton solver with capped increments, a predictor, halving on failure and a state cache."""
 
     def __init__(self, problem: MechanicsProblem, *, max_increment: Mapping[str, float] | None = None,
-                 newton: NewtonOptions | None = None, max_halvings: int = 8, cache_size: int = 64):
+                 newton: NewtonOptions | None = None, max_halvings: int = 8, cache_size: int = 64,
+                 predictor: str = "tangent"):
+        if predictor not in PREDICTORS:
+            raise InputError(f"unknown continuation predictor '{predictor}'", field="predictor",
+                             fix=f"choose one of {', '.join(PREDICTORS)}")
         self.problem = problem
         self.max_increment = dict(max_increment or {})
         self.newton = newton or NewtonOptions()
         self.max_halvings = max_halvings
+        self.predictor = predictor
         self.cache: OrderedDict[str, np.ndarray] = OrderedDict()
         self.cache_size = cache_size
         self.last: NewtonResult | None = None
-        self.stats = {"solves": 0, "newton_iterations": 0, "steps": 0, "halvings": 0, "cache_hits": 0}
+        self.stats = {"solves": 0, "newton_iterations": 0, "steps": 0, "halvings": 0, "cache_hits": 0,
+                      "predictions": 0}
 
     def _remember(self, inputs, w):
         key = _input_key(inputs)
@@ -158,6 +328,22 @@ class ContinuationSolver:
             if k in target and cap > 0:
                 M = max(M, math.ceil(float(np.max(np.abs(target[k] - start[k]))) / cap - 1e-12))
         return max(M, 1)
+
+    def _predict(self, w, s, s_try, trial, fac, previous) -> np.ndarray:
+        """Initial Newton guess at load fraction ``s_try`` from the equilibrium ``w`` at ``s``."""
+        if self.predictor == "tangent" and fac is not None:
+            w_pred = tangent_predictor(self.problem, w, trial, fac)
+            if w_pred is not None:
+                self.stats["predictions"] += 1
+                return w_pred
+        if self.predictor in ("tangent", "secant") and previous is not None:
+            s_prev, w_prev = previous
+            if s > s_prev:
+                w_pred = w + (s_try - s) / (s - s_prev) * (w - w_prev)
+                if np.all(np.isfinite(w_pred)) and self.problem.min_jacobian(w_pred) > 0:
+                    self.stats["predictions"] += 1
+                    return w_pred
+        return w
 
     def solve(self, target: Mapping[str, np.ndarray], w_start: np.ndarray | None = None,
               start: Inputs | None = None) -> NewtonResult:
@@ -179,6 +365,10 @@ class ContinuationSolver:
                 self.last = res
                 pb.inputs = goal
                 return res
+        # Newton's last factorisation belongs to w only if w is the state that solve returned
+        fac = None
+        if self.last is not None and w_start is not None and self.last.w is w_start:
+            fac = self.last.factorization
         M = self.n_increments(start, goal)
         s, ds = 0.0, 1.0 / M
         consecutive = 0
@@ -186,15 +376,19 @@ class ContinuationSolver:
         # hard budget: a path that keeps failing is an infeasible point, not a reason to stall an optimiser
         budget = self.newton.max_iter * (M + 2 * self.max_halvings)
         res = None
+        previous = None  # (fraction, state) of the converged step before the current one
         while s < 1.0 - 1e-14:
             step = min(ds, 1.0 - s)
             s_try = s + step
             trial = {k: start[k] + s_try * (goal[k] - start[k]) for k in goal}
-            res = newton_solve(pb, w, trial, self.newton)
+            guess = self._predict(w, s, s_try, trial, fac, previous) if self.predictor != "none" else w
+            res = newton_solve(pb, guess, trial, self.newton)
             total_it += res.iterations
             self.stats["steps"] += 1
             if res.converged:
+                previous = (s, w)
                 w, s = res.w, s_try
+                fac = res.factorization
                 self._remember(trial, w)
                 consecutive = 0
                 ds = min(2 * step, 1.0 / M)  # grow back towards the nominal increment after a success

@@ -21,6 +21,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..errors import InputError
+from ..fem import native
 from ..fem.assembly import SparseAssembler, scatter_vector
 from ..fem.geometry import CellQuadrature, FacetQuadrature
 from ..fem.spaces import TaylorHoodSpace
@@ -70,6 +71,87 @@ class _FacetSet:
     nodes: np.ndarray  # (nf, 6)
     dofs: np.ndarray  # (nf, 18)
     quad: FacetQuadrature
+
+
+def _det3(F: np.ndarray) -> np.ndarray:
+    """det of (n, 3, 3) matrices by the cofactor expansion (vectorised)."""
+    return (F[:, 0, 0] * (F[:, 1, 1] * F[:, 2, 2] - F[:, 1, 2] * F[:, 2, 1])
+            - F[:, 0, 1] * (F[:, 1, 0] * F[:, 2, 2] - F[:, 1, 2] * F[:, 2, 0])
+            + F[:, 0, 2] * (F[:, 1, 0] * F[:, 2, 1] - F[:, 1, 1] * F[:, 2, 0]))
+
+
+class Linearization:
+    """One evaluation of the problem at a state: residual, min J, and the tangent assembled on demand.
+
+    ``residual`` is R on the free dofs, ``R`` on all dofs; ``admissible`` says the state has no inverted
+    quadrature point and a finite residual; :meth:`tangent` assembles K_FF (free rows and columns, the fixed
+    CSR pattern of the problem) once and keeps it, :meth:`tangent_full` all rows and columns.
+    """
+
+    def __init__(self, problem: "MechanicsProblem", w, inputs, R, min_jacobian, A, cof, facet_K):
+        self.problem = problem
+        self.w = w
+        self.inputs = inputs
+        self.R = R
+        self.min_jacobian = min_jacobian
+        self._A, self._cof, self._facet_K = A, cof, facet_K
+        self._K = None
+        self._residual = None
+
+    @property
+    def residual(self) -> np.ndarray:
+        if self._residual is None:
+            self._residual = self.R[self.problem.free]
+        return self._residual
+
+    @property
+    def admissible(self) -> bool:
+        return self.min_jacobian > 0 and bool(np.all(np.isfinite(self.residual)))
+
+    def tangent(self) -> sp.csr_matrix:
+        if self._K is None:
+            if self._A is None:
+                raise ValueError("this evaluation has no point tangents (evaluate with tangent=True)")
+            pb = self.problem
+            pb.counters["tangent"] += 1
+            self._K = pb._tangent_matrix(pb._assembler, self._A, self._cof, self._facet_K)
+        return self._K
+
+    def tangent_full(self) -> sp.csr_matrix:
+        if self._A is None:
+            raise ValueError("this evaluation has no point tangents (evaluate with tangent=True)")
+        pb = self.problem
+        return pb._tangent_matrix(pb._full_tangent_assembler(), self._A, self._cof, self._facet_K)
+
+    def tangent_action(self, v: np.ndarray) -> np.ndarray:
+        """K v on all rows for a state increment ``v`` over all dofs, without assembling K (the directional
+        derivative of the residual from the point tangents: dP = A : grad dv + cof dp, d(J - 1) = cof : grad dv,
+        plus the facet blocks)."""
+        if self._A is None:
+            raise ValueError("this evaluation has no point tangents (evaluate with tangent=True)")
+        pb = self.problem
+        cq = pb.cq
+        du, dp = pb.space.split(np.asarray(v, float))
+        dF, dpq = cq.deformation_gradient_and_p1(du, dp)
+        dF = dF.reshape(-1, 9) - np.eye(3).reshape(9)
+        A = self._A.reshape(-1, 9, 9)
+        cof = self._cof.reshape(-1, 9)
+        dP = np.einsum("nab,nb->na", A, dF) + cof * dpq[:, None]
+        dJ = np.einsum("na,na->n", cof, dF)
+        n = pb.space.n_dofs
+        out = np.zeros(n)
+        if not native.residual(out, pb.space.cell_dofs, cq.dN, cq.dx, cq.N1, dP, dJ):
+            Re = np.hstack([forms.residual_u(cq.dN, cq.dx, dP.reshape(-1, 3, 3)), forms.residual_p(cq.dx, cq.N1, dJ)])
+            out = scatter_vector(pb.space.cell_dofs, Re, n)
+        for key, Kf in self._facet_K.items():
+            dofs = pb._facet_sets[key].dofs
+            if Kf is not None:
+                out += scatter_vector(dofs, np.einsum("fab,fb->fa", Kf, v[dofs]), n)
+        return out
+
+    def release_point_data(self) -> None:
+        """Drop the point tangents (after the matrices needed have been assembled)."""
+        self._A = self._cof = None
 
 
 class MechanicsProblem:
@@ -138,6 +220,8 @@ class MechanicsProblem:
         blocks = [self.space.cell_dofs] + [fs.dofs for fs in self._facet_sets.values()]
         self._assembler = SparseAssembler(blocks, blocks, (self.space.n_dofs,) * 2, self.free_mask, self.free_mask)
         self._full_assembler: SparseAssembler | None = None
+        self._fields_cache = None
+        #: residual evaluations and tangent-matrix assemblies so far
         self.counters = {"residual": 0, "tangent": 0}
         #: hyperelastic tangents with Dirichlet/spring conditions are symmetric; follower pressure breaks it
         self.symmetric_tangent = not self.pressure
@@ -198,53 +282,80 @@ class MechanicsProblem:
         return self._bc_nodes[key]
 
     def fields_at_points(self, inputs: Inputs) -> np.ndarray:
+        """Constitutive fields at all points (n_points, k); reused while the field inputs do not change."""
+        names = self.model.field_names
+        cached = self._fields_cache
+        if cached is not None and all(np.array_equal(inputs[n], v) for n, v in zip(names, cached[0])):
+            return cached[1]
         nc, nq = self.cq.dx.shape
         cols = []
-        for name in self.model.field_names:
+        for name in names:
             v = inputs[name]
             cols.append(np.full(nc * nq, v[0]) if v.size == 1 else self.cq.p1_at_points(v).reshape(-1))
-        return np.column_stack(cols)
+        m = np.ascontiguousarray(np.column_stack(cols))
+        self._fields_cache = ([np.array(inputs[n], float, copy=True) for n in names], m)
+        return m
 
     def _point_state(self, w):
         u, p = self.space.split(w)
-        F = self.cq.gradient(u).reshape(-1, 3, 3) + np.eye(3)
-        pq = self.cq.p1_at_points(p).reshape(-1)
-        return F, pq
+        return self.cq.deformation_gradient_and_p1(u, p)
 
     def deformation_gradient(self, w) -> np.ndarray:
         """F at all quadrature points, (nc, nq, 3, 3)."""
         return self._point_state(w)[0].reshape(self.cq.dx.shape + (3, 3))
 
     def min_jacobian(self, w) -> float:
-        return float(np.linalg.det(self._point_state(w)[0]).min())
+        return float(_det3(self._point_state(w)[0]).min())
 
     # ------------------------------------------------------------------ residual and tangent
     def _facet_positions(self, fs: _FacetSet, w):
         u = self.space.split(w)[0]
         return self.space.p2.node_coords[fs.nodes] + u[fs.nodes]
 
-    def _assemble(self, w, inputs, tangent: bool):
+    def evaluate(self, w, inputs: Inputs | None = None, *, tangent: bool = True) -> "Linearization":
+        """Residual (all dofs), min J at the points and -- if ``tangent`` -- the point tangents of state ``w``.
+
+        The tangent matrix itself is assembled on demand (:meth:`Linearization.tangent`), so a Newton line
+        search can evaluate trial states once and assemble K only for the accepted one.
+        """
         inputs = inputs or self.inputs
+        self.counters["residual"] += 1
         F, pq = self._point_state(w)
         m = self.fields_at_points(inputs)
         cq = self.cq
-        nc = cq.dx.shape[0]
         if tangent:
             P, Jm1, cof, A = self.kernels.tangent(F, pq, self.fibres, m)
         else:
-            P, Jm1, cof = self.kernels.stress(F, pq, self.fibres, m)
-        Re = np.hstack([forms.residual_u(cq.dN, cq.dx, P), forms.residual_p(cq.dx, cq.N1, Jm1)])
+            (P, Jm1, cof), A = self.kernels.stress(F, pq, self.fibres, m), None
+        n = self.space.n_dofs
+        R = np.zeros(n)
+        if not native.residual(R, self.space.cell_dofs, cq.dN, cq.dx, cq.N1, P, Jm1):
+            Re = np.hstack([forms.residual_u(cq.dN, cq.dx, P), forms.residual_p(cq.dx, cq.N1, Jm1)])
+            R = scatter_vector(self.space.cell_dofs, Re, n)
         if self.body_force is not None:
-            Re[:, :30] -= np.einsum("cq,qa,cqi->cai", cq.dx, cq.N2, self.body_force).reshape(nc, 30)
-        R = scatter_vector(self.space.cell_dofs, Re, self.space.n_dofs)
+            nc = cq.dx.shape[0]
+            Rb = np.einsum("cq,qa,cqi->cai", cq.dx, cq.N2, self.body_force).reshape(nc, 30)
+            R -= scatter_vector(self.space.cell_dofs[:, :30], Rb, n)
         facet_R, facet_K = self._facet_terms(w, inputs, tangent)
         for key, Rf in facet_R.items():
-            R += scatter_vector(self._facet_sets[key].dofs, Rf, self.space.n_dofs)
-        K = None
-        if tangent:
-            Ke = forms.tangent_blocks(cq.dN, cq.dx, cq.N1, A, cof)
-            K = self._assembler.matrix([Ke] + [facet_K[k] for k in self._facet_sets])
-        return R, K
+            R += scatter_vector(self._facet_sets[key].dofs, Rf, n)
+        min_j = 1.0 + float(Jm1.min()) if Jm1.size else 1.0
+        return Linearization(self, w, inputs, R, min_j, A, cof, facet_K)
+
+    def _tangent_matrix(self, assembler: SparseAssembler, A, cof, facet_K) -> sp.csr_matrix:
+        cq = self.cq
+        data = assembler.new_data()
+        if not native.tangent_into(data, assembler.block_positions[0], cq.dN, cq.dx, cq.N1, A, cof):
+            assembler.add_block(data, 0, forms.tangent_blocks_numpy(cq.dN, cq.dx, cq.N1, A, cof))
+        for k, key in enumerate(self._facet_sets):
+            assembler.add_block(data, k + 1, facet_K[key])
+        return assembler.csr(data)
+
+    def _full_tangent_assembler(self) -> SparseAssembler:
+        if self._full_assembler is None:
+            blocks = [self.space.cell_dofs] + [fs.dofs for fs in self._facet_sets.values()]
+            self._full_assembler = SparseAssembler(blocks, blocks, (self.space.n_dofs,) * 2)
+        return self._full_assembler
 
     def _facet_terms(self, w, inputs, tangent: bool):
         """Residual (nf, 18) and, if asked, tangent (nf, 18, 18) blocks of pressure and spring facets."""
@@ -260,30 +371,17 @@ class MechanicsProblem:
         return Rs, Ks
 
     def residual(self, w, inputs: Inputs | None = None, full: bool = False) -> np.ndarray:
-        self.counters["residual"] += 1
-        R, _ = self._assemble(w, inputs, False)
+        R = self.evaluate(w, inputs, tangent=False).R
         return R if full else R[self.free]
 
     def residual_and_tangent(self, w, inputs: Inputs | None = None):
         """(R on free dofs, K = dR/dw restricted to free rows and columns as CSR)."""
-        self.counters["residual"] += 1
-        self.counters["tangent"] += 1
-        R, K = self._assemble(w, inputs, True)
-        return R[self.free], K.tocsr()
+        lin = self.evaluate(w, inputs)
+        return lin.residual, lin.tangent()
 
     def tangent_full(self, w, inputs: Inputs | None = None) -> sp.csr_matrix:
         """dR/dw on all rows and columns (for reactions and Dirichlet sensitivities)."""
-        inputs = inputs or self.inputs
-        if self._full_assembler is None:
-            blocks = [self.space.cell_dofs] + [fs.dofs for fs in self._facet_sets.values()]
-            self._full_assembler = SparseAssembler(blocks, blocks, (self.space.n_dofs,) * 2)
-        F, pq = self._point_state(w)
-        m = self.fields_at_points(inputs)
-        _, _, cof, A = self.kernels.tangent(F, pq, self.fibres, m)
-        cq = self.cq
-        _, facet_K = self._facet_terms(w, inputs, True)
-        Ke = forms.tangent_blocks(cq.dN, cq.dx, cq.N1, A, cof)
-        return self._full_assembler.matrix([Ke] + [facet_K[k] for k in self._facet_sets])
+        return self.evaluate(w, inputs).tangent_full()
 
     # ------------------------------------------------------------------ reactions
     def reaction(self, w, key: str, inputs: Inputs | None = None) -> np.ndarray:
