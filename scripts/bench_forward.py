@@ -1,22 +1,30 @@
 #!/usr/bin/env python
-"""Forward-solver performance on the thesis shear cube, against a plain scikit-fem implementation.
+"""Forward-solver performance on the thesis shear cube: cardiac-nlp against DOLFINx (and scikit-fem).
 
-Problem: cube [0, 3]^3 mm, N x N x N boxes of 6 tetrahedra, Taylor-Hood P2-P1, mode FS (fibres x, sheets y):
-face x0 clamped, face x1 shifted by 0.3 mm along y, the other faces free.
+Problem: cube [0, 3]^3 mm, N x N x N boxes of 6 tetrahedra, Taylor-Hood P2-P1, fibres x, sheets y: face x0
+clamped, face x1 shifted by 0.3 mm along y, the other faces free; the isochoric Holzapfel-Ogden law (HO2009
+parameters) and, for an exact comparison, neo-Hookean mu = 1 kPa; quadrature degree 4 (the same 14-point rule
+in both codes); one thread.
 
-Ours (cardiac_nlp): isochoric Holzapfel-Ogden (HO2009 parameters) -- and, at equal law, neo-Hookean.
-Per N: dofs, assembly time (residual + tangent), factorisation time of the tangent for each available
-backend (pardiso: first factorisation with the symbolic analysis, then a numeric refactorisation reusing it;
-superlu; optional MUMPS if a Python binding is importable), Newton iterations and time per iteration.
+Ours (cardiac_nlp): one Newton solve from the unloaded state (no continuation), its iterations and time per
+iteration, and -- timed separately at the solution, best of ``--repeat`` -- the assembly of one iteration
+(point state, material kernels, residual and tangent into the fixed pattern), the PARDISO numeric
+refactorisation (symbolic analysis reused), the solve, and ``overhead`` = time per iteration / (assembly +
+refactorisation).
 
-Reference (scikit-fem): the same mesh and dofs, incompressible neo-Hookean u-p formulation
-psi = mu/2 (I1 - 3) + p (J - 1) written with skfem's BilinearForm/LinearForm and helpers, block tangent with
-the exact linearisation, Dirichlet dofs condensed, SuperLU (scipy spsolve), plain Newton -- in the style of
-skfem's own examples.  The printed ratio is ours / scikit-fem time per Newton iteration.
+DOLFINx (``--dolfinx-python``, default ``$DOLFINX_PYTHON`` or ``~/.venvs/dolfinx/bin/python``): the same mesh,
+law, boundary conditions and quadrature rule in UFL, solved by PETSc SNES (newtonls, bt line search) with
+MUMPS LU and LDL^T (``scripts/bench_forward_dolfinx.py`` runs in that interpreter; it says how to make the
+environment).  Per iteration time, assembly (residual + Jacobian evaluations per Jacobian), numeric
+factorisation, iterations and the displacement at the shared vertex (1.5, 0, 3); the faster of the two MUMPS
+variants is the reference of the ratio ``ours / DOLFINx``.  Skipped with a message where that interpreter or
+DOLFINx is missing.
 
-    python scripts/bench_forward.py                      # N = 2, 4, 8, 12
-    python scripts/bench_forward.py --n 2,4,8 --json /tmp/bench.json
-    python scripts/bench_forward.py --skfem-max-n 8      # skip scikit-fem on the largest meshes
+scikit-fem (``--skfem-max-n``): plain Newton with SuperLU on the neo-Hookean problem written with skfem forms.
+
+    python scripts/bench_forward.py                      # N = 4, 8, 12
+    python scripts/bench_forward.py --n 4,8 --json /tmp/bench.json
+    python scripts/bench_forward.py --no-dolfinx --skfem-max-n 8
 """
 from __future__ import annotations
 
@@ -36,7 +44,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from cardiac_nlp.materials import ConstitutiveModel, get_law  # noqa: E402
 from cardiac_nlp.mechanics import linear_solver as ls  # noqa: E402
 from cardiac_nlp.mechanics.boundary import DirichletBC  # noqa: E402
-from cardiac_nlp.mechanics.newton import ContinuationSolver, NewtonOptions, newton_solve  # noqa: E402
+from cardiac_nlp.mechanics.newton import NewtonOptions, newton_solve  # noqa: E402
 from cardiac_nlp.mechanics.problem import MechanicsProblem  # noqa: E402
 from cardiac_nlp.mesh import box_mesh  # noqa: E402
 
@@ -111,29 +119,22 @@ def bench_ours(n: int, law: str = "ho", backends=("pardiso", "superlu"), repeat:
     for method in (backends if newton_backends is None else newton_backends):
         if not ls.available(method):
             continue
-        opts = NewtonOptions(linear_solver=method)
+        opts = NewtonOptions(linear_solver=method, max_iter=50)
         pb.inputs = pb.with_inputs({"dirichlet:x1": start_x1})
         t0 = time.perf_counter()
         res = newton_solve(pb, pb.zero_state(), pb.with_inputs({"dirichlet:x1": target_x1}), options=opts)
-        strategy, steps = "one Newton solve", 1
-        if not res.converged:  # e.g. HO on N = 12: continue the shift in increments of SHIFT / 3
-            failed_iterations = res.iterations  # counted too: their time is in dt
-            cont = ContinuationSolver(pb, max_increment={"dirichlet:x1": SHIFT / 3}, newton=opts)
-            res = cont.solve({"dirichlet:x1": target_x1}, pb.zero_state(),
-                             pb.with_inputs({"dirichlet:x1": start_x1}))
-            strategy, steps = "continuation (3 increments, after a failed one-step solve)", cont.stats["steps"]
-            res.iterations += failed_iterations
         dt = time.perf_counter() - t0
         newton[method] = {"converged": bool(res.converged), "iterations": res.iterations, "seconds": dt,
-                          "per_iteration_s": dt / max(res.iterations, 1), "strategy": strategy,
-                          "load_steps": steps}
+                          "per_iteration_s": dt / max(res.iterations, 1), "evaluations": res.evaluations,
+                          "damping": res.damping, "strategy": "one Newton solve from the unloaded state"}
         w_sol = res.w
     pb.inputs = pb.with_inputs({"dirichlet:x1": target_x1})
     out["newton"] = newton
     from cardiac_nlp.benchmarks.land2015 import evaluate_displacement
     out["u_probe"] = evaluate_displacement(pb, w_sol, PROBE).tolist()
-    # assembly of residual + tangent at the solution
-    out["assembly_s"], (R, K) = _best(lambda: pb.residual_and_tangent(w_sol), repeat)
+    # one iteration's assembly at the solution: point state, kernels, residual and tangent matrix
+    out["assembly_s"], K = _best(lambda: pb.evaluate(w_sol).tangent(), repeat)
+    R = pb.residual(w_sol)
     out["residual_s"], _ = _best(lambda: pb.residual(w_sol), repeat)
     fact = {}
     for method in backends:
@@ -161,7 +162,50 @@ def bench_ours(n: int, law: str = "ho", backends=("pardiso", "superlu"), repeat:
         except Exception as exc:  # pragma: no cover - optional backend
             fact[name] = {"error": str(exc)}
     out["factorization"] = fact
+    main_method = "pardiso" if "pardiso" in newton else next(iter(newton), None)
+    if main_method and main_method in fact:
+        nw = newton[main_method]
+        floor = out["assembly_s"] + fact[main_method]["factor_s"]
+        out["assembly_plus_refactor_s"] = floor
+        out["overhead"] = nw["per_iteration_s"] / floor
     return out
+
+
+# ------------------------------------------------------------------------------------------------ DOLFINx
+def default_dolfinx_python() -> str:
+    return os.environ.get("DOLFINX_PYTHON", str(Path.home() / ".venvs" / "dolfinx" / "bin" / "python"))
+
+
+def bench_dolfinx(n: int, law: str, python: str, factors=("lu", "cholesky"), timeout: float = 3600) -> dict:
+    """The same problem in DOLFINx, run by ``python`` (a Python with dolfinx); {"skipped": reason} if absent."""
+    import subprocess
+    import tempfile
+
+    from cardiac_nlp.fem.quadrature import tet_rule
+
+    if not Path(python).exists():
+        return {"skipped": f"no DOLFINx interpreter at {python} (see scripts/bench_forward_dolfinx.py for how to "
+                           "make one; set --dolfinx-python or $DOLFINX_PYTHON)"}
+    mesh = box_mesh(n, (SIZE, SIZE, SIZE))
+    xi, wq = tet_rule(4)
+    params = dict(HO2009) if law == "ho" else {"mu": MU}
+    worker = Path(__file__).with_name("bench_forward_dolfinx.py")
+    with tempfile.TemporaryDirectory() as tmp:
+        case, out = Path(tmp) / "case.npz", Path(tmp) / "out.json"
+        np.savez(case, points=mesh.points, cells=mesh.cells, quad_points=xi, quad_weights=wq, quad_degree=4,
+                 law="ho" if law == "ho" else "neo-hookean", param_names=list(params),
+                 param_values=list(params.values()), size=SIZE, shift=SHIFT, probe=list(PROBE), atol=1e-10,
+                 rtol=1e-11, max_iter=50, switch="Cbar", factors=list(factors))
+        env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
+        proc = subprocess.run([python, str(worker), str(case), str(out)], capture_output=True, text=True,
+                              env=env, timeout=timeout)
+        if proc.returncode != 0:
+            tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["(no output)"]
+            return {"skipped": f"DOLFINx run failed: {tail[0]}"}
+        res = json.loads(out.read_text())
+    runs = res["runs"]
+    best = min(runs, key=lambda k: runs[k]["per_iteration_s"] if runs[k]["converged"] else float("inf"))
+    return {"version": res["dolfinx_version"], "petsc": res["petsc"], "runs": runs, "best": best, **runs[best]}
 
 
 # ------------------------------------------------------------------------------------------------ scikit-fem
@@ -268,39 +312,55 @@ def bench_skfem(n: int, max_iter: int = 25, tol: float = 1e-10) -> dict:
 
 # ------------------------------------------------------------------------------------------------ main
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--n", default="2,4,8,12", help="mesh sizes (default 2,4,8,12)")
-    ap.add_argument("--skfem-max-n", type=int, default=12, help="largest N solved with scikit-fem (default 12)")
-    ap.add_argument("--superlu-newton-max-n", type=int, default=8,
-                    help="largest N of the neo-Hookean Newton solve with SuperLU (default 8)")
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[1])
+    ap.add_argument("--n", default="4,8,12", help="mesh sizes (default 4,8,12)")
+    ap.add_argument("--dolfinx-python", default=default_dolfinx_python(),
+                    help="Python interpreter with DOLFINx (default $DOLFINX_PYTHON or ~/.venvs/dolfinx/bin/python)")
+    ap.add_argument("--no-dolfinx", action="store_true", help="skip the DOLFINx column")
+    ap.add_argument("--skfem-max-n", type=int, default=0, help="largest N solved with scikit-fem (default 0: none)")
+    ap.add_argument("--superlu-newton-max-n", type=int, default=4,
+                    help="largest N of the neo-Hookean Newton solve with SuperLU (default 4)")
     ap.add_argument("--repeat", type=int, default=2, help="repetitions of the timed kernels (best of)")
     ap.add_argument("--json", metavar="PATH", help="write all results as JSON")
     args = ap.parse_args(argv)
     ns = [int(v) for v in args.n.split(",") if v]
     rows = []
-    bench_ours(1, "ho", repeat=1), bench_ours(1, "neo-hookean", repeat=1), bench_skfem(1)  # warm-up
+    bench_ours(1, "ho", repeat=1), bench_ours(1, "neo-hookean", repeat=1)  # warm-up: kernels compiled
+    if args.skfem_max_n:
+        bench_skfem(1)
+    print(f"load average before: {os.getloadavg()[0]:.2f} (1 min)", flush=True)
     for n in ns:
-        # HO needs ~10-25 Newton iterations from zero: full Newton with the default backend only (SuperLU
-        # is timed on one factorisation); neo-Hookean (4 iterations) runs Newton with every backend
         ho = bench_ours(n, "ho", repeat=args.repeat, newton_backends=[ls.default_method()])
         nh = bench_ours(n, "neo-hookean", repeat=args.repeat,
                         newton_backends=None if n <= args.superlu_newton_max_n else [ls.default_method()])
+        dx_ho = dx_nh = None
+        if not args.no_dolfinx:
+            dx_nh = bench_dolfinx(n, "neo-hookean", args.dolfinx_python)
+            dx_ho = bench_dolfinx(n, "ho", args.dolfinx_python)
         sk = bench_skfem(n) if n <= args.skfem_max_n else None
-        row = {"n": n, "dofs": ho["dofs"], "ours_ho": ho, "ours_neo_hookean": nh, "skfem": sk}
-        if sk is not None:  # same neo-Hookean problem in both codes: the solutions must agree
-            row["neo_hookean_u_probe_difference"] = float(np.abs(np.subtract(sk["u_probe"],
-                                                                              nh["u_probe"])).max())
-        if sk is not None:
-            sk_it = sk["per_iteration_s"]
-            row["ratio_ho_pardiso"] = ho["newton"]["pardiso"]["per_iteration_s"] / sk_it if "pardiso" in ho["newton"] else None
-            row["ratio_neo_hookean_pardiso"] = (nh["newton"]["pardiso"]["per_iteration_s"] / sk_it
-                                                if "pardiso" in nh["newton"] else None)
-            row["ratio_neo_hookean_superlu"] = (nh["newton"]["superlu"]["per_iteration_s"] / sk_it
-                                                if "superlu" in nh["newton"] else None)
+        row = {"n": n, "dofs": ho["dofs"], "ours_ho": ho, "ours_neo_hookean": nh, "dolfinx_ho": dx_ho,
+               "dolfinx_neo_hookean": dx_nh, "skfem": sk, "load_average": os.getloadavg()[0]}
+        for law, ours, ref in (("ho", ho, dx_ho), ("neo_hookean", nh, dx_nh)):
+            if ref and "skipped" not in ref:
+                nw = ours["newton"].get("pardiso") or next(iter(ours["newton"].values()))
+                row[f"ratio_{law}_vs_dolfinx"] = nw["per_iteration_s"] / ref["per_iteration_s"]
+                du = np.subtract(ref["u_probe"], ours["u_probe"])
+                row[f"{law}_u_probe_relative_difference"] = float(np.linalg.norm(du) / np.linalg.norm(ours["u_probe"]))
+        if sk is not None:  # same neo-Hookean problem: the solutions must agree
+            row["neo_hookean_u_probe_difference_skfem"] = float(np.abs(np.subtract(sk["u_probe"],
+                                                                                   nh["u_probe"])).max())
+            nw = nh["newton"].get("pardiso") or next(iter(nh["newton"].values()))
+            row["ratio_neo_hookean_vs_skfem"] = nw["per_iteration_s"] / sk["per_iteration_s"]
         rows.append(row)
         _print_row(row)
+    for row in rows:
+        for key in ("dolfinx_ho", "dolfinx_neo_hookean"):
+            if row[key] and "skipped" in row[key]:
+                print(f"DOLFINx skipped: {row[key]['skipped']}")
+                break
+    print(f"load average after: {os.getloadavg()[0]:.2f} (1 min)")
     if args.json:
-        Path(args.json).write_text(json.dumps({"rows": rows, "threads": os.cpu_count(),
+        Path(args.json).write_text(json.dumps({"rows": rows, "threads": os.environ.get("OMP_NUM_THREADS"),
                                                "python": sys.version.split()[0]}, indent=1, default=_plain))
     return 0
 
@@ -316,33 +376,37 @@ def _plain(o):
 _HEADER_DONE = False
 
 
-def _f(v, fmt="{:8.3f}"):
-    return fmt.format(v) if isinstance(v, (int, float)) and v is not None else f"{'-':>8}"
+def _f(v, fmt="{:7.3f}"):
+    return fmt.format(v) if isinstance(v, (int, float)) and v is not None else f"{'-':>7}"
 
 
 def _print_row(row):
     global _HEADER_DONE
     if not _HEADER_DONE:
-        print(f"{'N':>3} {'dofs':>7} | {'asm':>8} {'pard1st':>8} {'pardiso':>8} {'superlu':>8} {'mumps':>8} | "
-              f"{'it':>3} {'s/it':>8} {'NH s/it':>8} | {'skfem it':>8} {'s/it':>8} {'asm':>8} {'solve':>8} | "
-              f"{'ratio':>6} {'ratioNH':>7}")
+        print(f"{'N':>3} {'dofs':>7} {'law':>3} | {'it':>3} {'s/it':>7} {'asm':>7} {'refac':>7} {'solve':>7} "
+              f"{'ovh':>5} | {'DOLFINx':>7} {'it':>3} {'s/it':>7} {'asm':>7} {'factor':>7} | {'ratio':>6} "
+              f"{'du_rel':>8}")
         _HEADER_DONE = True
-    ho, nh, sk = row["ours_ho"], row["ours_neo_hookean"], row["skfem"]
-    fa = ho["factorization"]
-    mumps = next((v.get("factor_s") for k, v in fa.items() if "mumps" in k), None)
-    nw = ho["newton"].get("pardiso") or ho["newton"]["superlu"]
-    nwh = nh["newton"].get("pardiso") or nh["newton"]["superlu"]
-    line = (f"{row['n']:>3} {row['dofs']:>7} | {_f(ho['assembly_s'])} "
-            f"{_f(fa.get('pardiso', {}).get('analysis+factor_s'))} {_f(fa.get('pardiso', {}).get('factor_s'))} "
-            f"{_f(fa['superlu']['factor_s'])} {_f(mumps)} | {nw['iterations']:>3} {_f(nw['per_iteration_s'])} "
-            f"{_f(nwh['per_iteration_s'])} | ")
-    if sk:
-        line += (f"{sk['newton_iterations']:>8} {_f(sk['per_iteration_s'])} {_f(sk['assembly_s'])} "
-                 f"{_f(sk['solve_s'])} | {_f(row['ratio_ho_pardiso'], '{:6.3f}')} "
-                 f"{_f(row['ratio_neo_hookean_pardiso'], '{:7.3f}')}")
-    else:
-        line += f"{'(skipped)':>35} |"
-    print(line, flush=True)
+    for law, key, dkey in (("ho", "ours_ho", "dolfinx_ho"), ("nh", "ours_neo_hookean", "dolfinx_neo_hookean")):
+        ours, ref = row[key], row[dkey]
+        nw = ours["newton"].get("pardiso") or next(iter(ours["newton"].values()))
+        fa = ours["factorization"].get("pardiso", {})
+        line = (f"{row['n']:>3} {row['dofs']:>7} {law:>3} | {nw['iterations']:>3} {_f(nw['per_iteration_s'])} "
+                f"{_f(ours['assembly_s'])} {_f(fa.get('factor_s'))} {_f(fa.get('solve_s'))} "
+                f"{_f(ours.get('overhead'), '{:5.2f}')} | ")
+        if ref and "skipped" not in ref:
+            name = "ho" if law == "ho" else "neo_hookean"
+            ratio = row.get(f"ratio_{name}_vs_dolfinx")
+            du = row.get(f"{name}_u_probe_relative_difference", float("nan"))
+            line += (f"{ref['factorization'][6:]:>7} {ref['iterations']:>3} {_f(ref['per_iteration_s'])} "
+                     f"{_f(ref['assembly_s'])} {_f(ref['factor_s'])} | {_f(ratio, '{:6.3f}')} {du:8.1e}")
+        else:
+            line += f"{'(DOLFINx skipped)':>35} |"
+        print(line, flush=True)
+    if row.get("skfem"):
+        sk = row["skfem"]
+        print(f"    scikit-fem neo-Hookean: {sk['newton_iterations']} it, {sk['per_iteration_s']:.3f} s/it, "
+              f"ours/skfem {row['ratio_neo_hookean_vs_skfem']:.3f}, |du| {row['neo_hookean_u_probe_difference_skfem']:.1e}")
 
 
 if __name__ == "__main__":
