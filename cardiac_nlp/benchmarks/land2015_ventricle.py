@@ -50,7 +50,7 @@ from typing import Sequence
 
 import numpy as np
 
-from ..errors import ConvergenceError
+from ..errors import ConvergenceError, InputError
 from ..fem.basis import p1_values
 from ..fem.quadrature import tet_rule
 from ..geometry.fibres import analytic_fibres
@@ -74,10 +74,24 @@ def _quadrature_points(mesh, degree: int) -> np.ndarray:
     return np.einsum("qa,cak->cqk", p1_values(xi), mesh.points[mesh.cells])
 
 
+MESHERS = ("structured", "gmsh")
+
+
+def land_ventricle(refinement: int = 0, mesher: str = "structured") -> Ventricle:
+    """The benchmark ellipsoid at a refinement level: the structured mesh (:data:`LAND_LEVELS`) or the graded
+    gmsh mesh (:data:`~cardiac_nlp.geometry.gmsh_ventricle.GMSH_LAND_LEVELS`)."""
+    if mesher == "structured":
+        return land2015_ventricle(refinement)
+    if mesher == "gmsh":
+        from ..geometry.gmsh_ventricle import gmsh_land2015_ventricle
+        return gmsh_land2015_ventricle(refinement)
+    raise InputError(f"unknown mesher '{mesher}'", field="mesher", fix=f"choose one of {', '.join(MESHERS)}")
+
+
 def build_problem(problem: int, refinement: int = 0, *, isochoric: bool = True, quadrature_degree: int = 4,
-                  ventricle: Ventricle | None = None) -> tuple[MechanicsProblem, Ventricle]:
+                  ventricle: Ventricle | None = None, mesher: str = "structured") -> tuple[MechanicsProblem, Ventricle]:
     """The MechanicsProblem of Land Problem 2 or 3 at zero load, and its ventricle."""
-    lv = ventricle or land2015_ventricle(refinement)
+    lv = ventricle or land_ventricle(refinement, mesher)
     mesh = lv.mesh
     bcs = dict(dirichlet=[DirichletBC("base", (0, 1, 2), 0.0, name="base")],
                pressure=[PressureBC("endo", 0.0, name="endo")])
@@ -97,9 +111,11 @@ def build_problem(problem: int, refinement: int = 0, *, isochoric: bool = True, 
 
 
 def _run(problem: int, refinement: int, target: dict, max_increment: dict, *, isochoric: bool,
-         quadrature_degree: int, linear_solver: str | None, line_search: bool, output: str | None) -> dict:
+         quadrature_degree: int, linear_solver: str | None, line_search: bool, output: str | None,
+         mesher: str = "structured") -> dict:
     t0 = time.perf_counter()
-    pb, lv = build_problem(problem, refinement, isochoric=isochoric, quadrature_degree=quadrature_degree)
+    pb, lv = build_problem(problem, refinement, isochoric=isochoric, quadrature_degree=quadrature_degree,
+                           mesher=mesher)
     t_setup = time.perf_counter() - t0
     solver = ContinuationSolver(pb, max_increment=max_increment,
                                 newton=NewtonOptions(atol=1e-8, rtol=1e-10, max_iter=30, line_search=line_search,
@@ -115,7 +131,7 @@ def _run(problem: int, refinement: int, target: dict, max_increment: dict, *, is
         err = str(exc)
     mesh = lv.mesh
     out = {
-        "problem": problem, "refinement": int(refinement), "isochoric": bool(isochoric),
+        "problem": problem, "refinement": int(refinement), "mesher": mesher, "isochoric": bool(isochoric),
         "n_vertices": mesh.n_vertices, "n_cells": mesh.n_cells, "dofs": pb.space.n_dofs,
         "mesh": dict(lv.resolution, hmax_mm=mesh.hmax()),
         "loads": {k: float(np.ravel(v)[0]) for k, v in target.items()},
@@ -159,6 +175,7 @@ def _study(fn, levels: Sequence[int], **kw) -> dict:
     last = runs[-1]
     return {"problem": last["problem"], "refinements": [int(k) for k in levels], "runs": runs,
             "endo_apex_z": z, "epi_apex_z": ze, "cavity_volume_mm3_per_level": vols,
+            "dofs_per_level": [r["dofs"] for r in runs],
             "endo_apex_z_change": [None if None in (z[i], z[i - 1]) else z[i] - z[i - 1] for i in range(1, len(z))],
             "endo_apex": last["endo_apex"], "epi_apex": last["epi_apex"],
             "cavity_volume_mm3": last["cavity_volume_mm3"], "dofs": last["dofs"],
@@ -168,34 +185,37 @@ def _study(fn, levels: Sequence[int], **kw) -> dict:
 
 def run_problem2(refinement: int | Sequence[int] = 0, *, pressure: float = 10.0, pressure_increment: float = 1.0,
                  isochoric: bool = True, quadrature_degree: int = 4, linear_solver: str | None = None,
-                 line_search: bool = True, output: str | None = None) -> dict:
-    """Problem 2 (passive inflation to ``pressure`` kPa) at refinement level(s) 0..3 (:data:`LAND_LEVELS`).
+                 line_search: bool = True, output: str | None = None, mesher: str = "structured") -> dict:
+    """Problem 2 (passive inflation to ``pressure`` kPa) at refinement level(s) 0..3 (:data:`LAND_LEVELS`, or
+    the gmsh levels with ``mesher="gmsh"``).
 
     A list of levels gives a refinement study: per-level ``runs`` and the apex positions per level.
     """
     if not np.isscalar(refinement):
         return _study(run_problem2, list(refinement), pressure=pressure, pressure_increment=pressure_increment,
                       isochoric=isochoric, quadrature_degree=quadrature_degree, linear_solver=linear_solver,
-                      line_search=line_search, output=None)
+                      line_search=line_search, output=None, mesher=mesher)
     return _run(2, int(refinement), {"pressure:endo": [pressure]}, {"pressure:endo": pressure_increment},
                 isochoric=isochoric, quadrature_degree=quadrature_degree, linear_solver=linear_solver,
-                line_search=line_search, output=output)
+                line_search=line_search, output=output, mesher=mesher)
 
 
 def run_problem3(refinement: int | Sequence[int] = 0, *, pressure: float = 15.0, Ta: float = 60.0,
                  increments: int = 15, isochoric: bool = True, quadrature_degree: int = 4,
-                 linear_solver: str | None = None, line_search: bool = True, output: str | None = None) -> dict:
+                 linear_solver: str | None = None, line_search: bool = True, output: str | None = None,
+                 mesher: str = "structured") -> dict:
     """Problem 3 (pressure ``pressure`` kPa and active stress ``Ta`` kPa, continued together in ``increments``
-    equal steps, halved on failure) at refinement level(s) 0..3."""
+    equal steps, halved on failure) at refinement level(s) 0..3 of the structured or the gmsh mesh."""
     if not np.isscalar(refinement):
         return _study(run_problem3, list(refinement), pressure=pressure, Ta=Ta, increments=increments,
                       isochoric=isochoric, quadrature_degree=quadrature_degree, linear_solver=linear_solver,
-                      line_search=line_search, output=None)
+                      line_search=line_search, output=None, mesher=mesher)
     n = max(int(increments), 1)
     return _run(3, int(refinement), {"pressure:endo": [pressure], "Ta": [Ta]},
                 {"pressure:endo": pressure / n, "Ta": Ta / n}, isochoric=isochoric,
                 quadrature_degree=quadrature_degree, linear_solver=linear_solver, line_search=line_search,
-                output=output)
+                output=output, mesher=mesher)
 
 
-__all__ = ["run_problem2", "run_problem3", "build_problem", "LAND_LEVELS", "REFERENCE"]
+__all__ = ["run_problem2", "run_problem3", "build_problem", "land_ventricle", "LAND_LEVELS", "MESHERS",
+           "REFERENCE"]

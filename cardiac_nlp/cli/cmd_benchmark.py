@@ -16,6 +16,8 @@ def benchmark_land2015(args, ctx) -> dict:
     kw = {}
     if args.problem == 1:
         kw["increments"] = args.increments
+    elif args.mesher != "structured":
+        kw["mesher"] = args.mesher
     ctx.logger.info("Land 2015 problem %d, refinement %s", args.problem, args.refine)
     return run_land2015(args.problem, args.refine, **kw)
 
@@ -37,4 +39,7 @@ def register(subparsers) -> None:
                            "refinement study")
     land.add_argument("--increments", type=int, default=4, metavar="M",
                       help="problem 1: load increments of the pressure continuation (default 4)")
+    land.add_argument("--mesher", choices=["structured", "gmsh"], default="structured",
+                      help="problems 2 and 3: the structured ellipsoid mesh (default) or the graded gmsh mesh; "
+                           "--refine picks the level of either")
     land.set_defaults(handler=benchmark_land2015)

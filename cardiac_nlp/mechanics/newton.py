@@ -269,7 +269,9 @@ def tangent_predictor(problem: MechanicsProblem, w: np.ndarray, inputs: Inputs,
 
     dw_D is the change of the Dirichlet values and K dw_F = -(R_F(w; inputs) + K_FD dw_D), solved with
     ``factorization`` (of a tangent near w, e.g. Newton's last).  None if the factorisation is no longer
-    held, the solve fails or the predicted state inverts elements.
+    held, the solve fails, the predicted state inverts elements or -- for loads other than Dirichlet values --
+    its residual exceeds the residual of w itself at the new inputs (a predictor must not start Newton further
+    from the solution than no predictor).
     """
     if factorization is None or not factorization.current:
         return None
@@ -287,7 +289,12 @@ def tangent_predictor(problem: MechanicsProblem, w: np.ndarray, inputs: Inputs,
         return None
     out = target.copy()
     out[free] = w[free] + dw
-    if not np.all(np.isfinite(out)) or problem.min_jacobian(out) <= 0:
+    if not np.all(np.isfinite(out)):
+        return None
+    check = problem.evaluate(out, inputs, tangent=False)
+    if not check.admissible:
+        return None
+    if not moved and np.linalg.norm(check.residual) > np.linalg.norm(lin.residual):
         return None
     return out
 
