@@ -17,6 +17,12 @@ import scipy.sparse.linalg as spla
 from ..errors import SolverError
 
 
+def _same_memory(a: np.ndarray, b: np.ndarray) -> bool:
+    """True if two arrays are views of the same memory with the same layout (hence equal)."""
+    return a is b or (a.shape == b.shape and a.strides == b.strides and a.dtype == b.dtype
+                      and a.__array_interface__["data"][0] == b.__array_interface__["data"][0])
+
+
 class Factorization:
     method = "abstract"
 
@@ -121,12 +127,6 @@ class _MKLPardiso:
         if err.value != 0:
             raise SolverError(f"PARDISO phase {phase} failed (error {err.value}{_PARDISO_ERRORS.get(err.value, '')})")
 
-    def matches(self, indptr, indices) -> bool:
-        if indices is self.indices or (indices.base is not None and indices.base is self.indices.base):
-            return indptr.shape == self.indptr.shape
-        return (indptr.shape == self.indptr.shape and indices.shape == self.indices.shape
-                and np.array_equal(indptr, self.indptr) and np.array_equal(indices, self.indices))
-
     def factorize(self, data: np.ndarray) -> int:
         data = np.ascontiguousarray(data, dtype=float)
         if not np.all(np.isfinite(data)):
@@ -183,7 +183,7 @@ class _PatternHandle:
             self.solver = _MKLPardiso(A.indptr, A.indices, mtype, A.data)
 
     def matches(self, A) -> bool:
-        if A.indices is self.full_indices and A.indptr is self.full_indptr:
+        if _same_memory(A.indices, self.full_indices) and _same_memory(A.indptr, self.full_indptr):
             return True
         return (A.indptr.shape == self.full_indptr.shape and A.indices.shape == self.full_indices.shape
                 and np.array_equal(A.indptr, self.full_indptr) and np.array_equal(A.indices, self.full_indices))

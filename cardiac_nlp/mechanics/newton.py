@@ -55,6 +55,10 @@ from .problem import Inputs, Linearization, MechanicsProblem
 log = logging.getLogger(__name__)
 
 MERITS = ("natural", "residual")
+#: a predicted state whose simplified Newton correction is longer than this multiple of the predicted increment
+#: is discarded (the linearisation no longer describes the step; e.g. a prediction from a state far from
+#: equilibrium).  Slender structures give ratios above 1 for predictions that still save iterations.
+PREDICTOR_MAX_THETA = 10.0
 PREDICTORS = ("tangent", "secant", "none")
 
 
@@ -68,6 +72,10 @@ class NewtonOptions:
     linear_solver: str | None = None
     #: step acceptance: "natural" (residual decrease or natural monotonicity) or "residual" (monotone ||R||)
     merit: str = "natural"
+    #: non-monotone watchdog: consecutive full steps that may raise ||R|| (up to ``watchdog_growth`` times the
+    #: best residual so far) before Newton returns to the best state and backtracks; 0 = monotone
+    watchdog: int = 3
+    watchdog_growth: float = 1e4
 
     def __post_init__(self):
         if self.merit not in MERITS:
@@ -144,8 +152,18 @@ def newton_solve(problem: MechanicsProblem, w0: np.ndarray, inputs: Inputs | Non
         return NewtonResult(w, False, it, rn, history, fac, n_eval, damping)
     tol = max(opt.atol, opt.rtol * r0)
     last = None  # (dw, dw_bar, lambda) of a damped previous iteration, for the a-priori damping estimate
+    watchdog = opt.watchdog if opt.line_search else 0
+    best = (w, rn)  # the watchdog's reference: the state with the smallest residual so far
+    relaxed = 0
     while rn > tol and it < opt.max_iter:
         it += 1
+        if relaxed >= watchdog > 0 and rn > (1 - 1e-4) * best[1]:
+            # the relaxed full steps made no progress: back to the best state, monotone from here on
+            w = best[0]
+            lin = problem.evaluate(w, inputs)
+            n_eval += 1
+            R, rn = lin.residual, best[1]
+            watchdog, relaxed, last = 0, 0, None
         try:
             fac = factorize(lin.tangent(), opt.linear_solver, symmetric=problem.symmetric_tangent)
             dw = -fac.solve(R)
@@ -155,23 +173,42 @@ def newton_solve(problem: MechanicsProblem, w0: np.ndarray, inputs: Inputs | Non
         if not np.all(np.isfinite(dw)):
             return NewtonResult(w, False, it, rn, history, fac, n_eval, damping)
         lin.release_point_data()
-        lam0 = 1.0
-        if last is not None:  # Deuflhard: lambda_0 = min(1, ||dw_k-1|| ||dw_bar_k|| lambda_k-1 / (||dw_bar_k - dw_k|| ||dw_k||))
-            dw_prev, dw_bar, lam_prev = last
-            wts = _block_weights(problem, dw)
-            den = float(np.linalg.norm(wts * (dw_bar - dw))) * float(np.linalg.norm(wts * dw))
-            num = float(np.linalg.norm(wts * dw_prev)) * float(np.linalg.norm(wts * dw_bar)) * lam_prev
-            lam0 = min(1.0, max(num / den if den > 0 else 1.0, lam_prev / 10, 1e-3))
-        step = _line_search(problem, w, dw, R, rn, fac, inputs, opt, lam0)
-        n_eval += step.evaluations
-        if step.linearization is None:
-            return NewtonResult(w, False, it, rn, history, fac, n_eval, damping)
+        step = None
+        tried_full = False
+        if watchdog > 0 and relaxed < watchdog and last is None:
+            tried_full = True
+            # non-monotone full step: accepted when admissible and not absurdly worse than the best state
+            w_try = w.copy()
+            w_try[free] += dw
+            lin_try = problem.evaluate(w_try, inputs)
+            n_eval += 1
+            rn_try = float(np.linalg.norm(lin_try.residual)) if lin_try.admissible else math.inf
+            if rn_try <= (1 - 1e-4) * best[1] or rn_try < opt.atol:
+                step, relaxed = _Step(w_try, lin_try, 1.0, 0), 0
+            elif rn_try <= opt.watchdog_growth * best[1]:
+                step, relaxed = _Step(w_try, lin_try, 1.0, 0), relaxed + 1
+            else:
+                del lin_try
+        if step is None:
+            lam0 = 0.5 if tried_full else 1.0
+            if last is not None:  # Deuflhard: lambda_0 = min(1, ||dw_k-1|| ||dw_bar_k|| lambda_k-1 / (||dw_bar_k - dw_k|| ||dw_k||))
+                dw_prev, dw_bar, lam_prev = last
+                wts = _block_weights(problem, dw)
+                den = float(np.linalg.norm(wts * (dw_bar - dw))) * float(np.linalg.norm(wts * dw))
+                num = float(np.linalg.norm(wts * dw_prev)) * float(np.linalg.norm(wts * dw_bar)) * lam_prev
+                lam0 = min(1.0, max(num / den if den > 0 else 1.0, 2 * lam_prev))
+            step = _line_search(problem, w, dw, R, rn, fac, inputs, opt, lam0)
+            n_eval += step.evaluations
+            if step.linearization is None:
+                return NewtonResult(w, False, it, rn, history, fac, n_eval, damping)
         lam = step.lam
         damping.append(lam)
         w, lin = step.w, step.linearization
         R = lin.residual
         rn = float(np.linalg.norm(R))
         history.append(rn)
+        if rn < best[1]:
+            best, relaxed = (w, rn), 0
         last = (dw, step.dw_bar, lam) if lam < 1.0 and step.dw_bar is not None else None
     converged = rn <= tol
     return NewtonResult(w, converged, it, rn, history, fac, n_eval, damping, linearization=lin)
@@ -230,7 +267,7 @@ def _line_search(problem: MechanicsProblem, w, dw, R, rn, fac: Factorization, in
         mu = 0.5 * n_dw * lam * lam / dev if dev > 0 else math.inf  # Deuflhard's damping estimate
         if decrease or theta <= 1 - lam / 4:
             return _Step(w_try, lin, lam, n, dw_bar)
-        lam = min(max(mu, lam / 10), lam / 2)
+        lam = min(max(mu, lam / 4), lam / 2)
     return _Step(None, None, lam, n)
 
 
@@ -269,9 +306,9 @@ def tangent_predictor(problem: MechanicsProblem, w: np.ndarray, inputs: Inputs,
 
     dw_D is the change of the Dirichlet values and K dw_F = -(R_F(w; inputs) + K_FD dw_D), solved with
     ``factorization`` (of a tangent near w, e.g. Newton's last).  None if the factorisation is no longer
-    held, the solve fails, the predicted state inverts elements or -- for loads other than Dirichlet values --
-    its residual exceeds the residual of w itself at the new inputs (a predictor must not start Newton further
-    from the solution than no predictor).
+    held, the solve fails, the predicted state inverts elements, or the simplified Newton correction at the
+    predicted state is longer than the predicted increment itself (the prediction left the region where the
+    linearisation holds).
     """
     if factorization is None or not factorization.current:
         return None
@@ -294,7 +331,15 @@ def tangent_predictor(problem: MechanicsProblem, w: np.ndarray, inputs: Inputs,
     check = problem.evaluate(out, inputs, tangent=False)
     if not check.admissible:
         return None
-    if not moved and np.linalg.norm(check.residual) > np.linalg.norm(lin.residual):
+    try:
+        correction = factorization.solve(-check.residual)
+    except SolverError:
+        return None
+    increment = out[free] - w[free]
+    wts = _block_weights(problem, increment)
+    theta = float(np.linalg.norm(wts * correction) / max(float(np.linalg.norm(wts * increment)), 1e-300))
+    log.debug("tangent predictor: simplified correction / increment = %.3g", theta)
+    if not theta <= PREDICTOR_MAX_THETA:
         return None
     return out
 
@@ -343,7 +388,7 @@ class ContinuationSolver:
             if w_pred is not None:
                 self.stats["predictions"] += 1
                 return w_pred
-        if self.predictor in ("tangent", "secant") and previous is not None:
+        if self.predictor == "secant" and previous is not None:
             s_prev, w_prev = previous
             if s > s_prev:
                 w_pred = w + (s_try - s) / (s - s_prev) * (w - w_prev)
