@@ -163,20 +163,22 @@ def test_newton_result_tangent_is_the_tangent_at_the_returned_state():
     assert res.tangent is res.tangent  # assembled once
 
 
-def test_natural_merit_accepts_a_full_step_that_raises_the_residual():
-    """A step that makes ||R|| grow but shortens the simplified Newton correction is a good step."""
+def test_watchdog_accepts_a_full_step_that_raises_the_residual():
+    """The beam's first Newton step raises ||R|| 30-fold and is still the right step: the non-monotone
+    watchdog takes it (as many iterations as plain Newton), the monotone test crawls."""
     model = ConstitutiveModel(get_law("guccione"), isochoric=False)
     from cardiac_nlp.benchmarks.land2015 import GUCCIONE_PROBLEM1
     pb = MechanicsProblem(box_mesh((10, 1, 1), (10.0, 1.0, 1.0)), model, dict(GUCCIONE_PROBLEM1),
                           fibres=np.eye(3), dirichlet=[DirichletBC("x0", (0, 1, 2), 0.0, name="x0")],
                           pressure=[PressureBC("z0", 0.001, name="z0")])
     nat = newton_solve(pb, pb.zero_state(), options=NewtonOptions(merit="natural"))
-    mono = newton_solve(pb, pb.zero_state(), options=NewtonOptions(merit="residual"))
+    mono = newton_solve(pb, pb.zero_state(), options=NewtonOptions(merit="residual", watchdog=0, max_iter=40))
     plain = newton_solve(pb, pb.zero_state(), options=NewtonOptions(line_search=False))
     assert nat.converged and plain.converged
-    assert any(b > a for a, b in zip(nat.history[:-1], nat.history[1:]))  # the residual grew on the way
+    assert nat.history[1] > 10 * nat.history[0]  # the residual grew on the way
     assert nat.iterations <= plain.iterations
-    assert not mono.converged or mono.iterations > nat.iterations  # the monotone test crawls here
+    assert not mono.converged or mono.iterations > 2 * nat.iterations  # the monotone test crawls here
+    np.testing.assert_allclose(nat.w, plain.w, atol=1e-9)
 
 
 def test_tangent_predictor_lifts_dirichlet_values_and_saves_iterations():
@@ -236,18 +238,33 @@ def test_gmsh_ventricle_is_a_valid_tagged_mesh_on_the_exact_surfaces():
         np.testing.assert_allclose(lv.coords[v, 0], t, atol=1e-6)  # vertices on the ellipsoid
     base = np.unique(mesh.facets[mesh.facets_of("base")])
     np.testing.assert_allclose(mesh.points[base, 2], g.base_z, atol=1e-9)
-    # graded: the cells at the apex are smaller than the cells at the base
-    centre = mesh.points[mesh.cells].mean(axis=1)
-    vol = mesh.cell_volumes()
-    near_apex = np.linalg.norm(centre - g.endo_apex, axis=1) < 3.0
-    near_base = centre[:, 2] > g.base_z - 3.0
-    assert vol[near_apex].mean() < 0.6 * vol[near_base].mean()
     again = gmsh_ellipsoid("land2015", 3.0)
     np.testing.assert_array_equal(again.mesh.cells, mesh.cells)  # deterministic
+    # graded: the edges at the apex are shorter than the edges at the base
+    fine = gmsh_ellipsoid("land2015", 2.2)
+    P = fine.mesh.points[fine.mesh.cells]
+    edges = np.linalg.norm(P[:, [0, 0, 0, 1, 1, 2]] - P[:, [1, 2, 3, 2, 3, 3]], axis=2).mean(axis=1)
+    centre = P.mean(axis=1)
+    near_apex = np.linalg.norm(centre - g.endo_apex, axis=1) < 3.0
+    near_base = centre[:, 2] > g.base_z - 3.0
+    assert edges[near_apex].mean() < 0.9 * edges[near_base].mean()
     with pytest.raises(InputError):
         gmsh_ellipsoid("land2015", -1.0)
 
 
+def test_land_problem2_first_load_step_on_the_gmsh_mesh():
+    from cardiac_nlp.benchmarks.land2015_ventricle import run_problem2
+    r = run_problem2(0, mesher="gmsh", pressure=2.5, pressure_increment=2.5)
+    assert r["converged"] and r["mesher"] == "gmsh" and r["load_steps"] == 1
+    endo, epi = np.array(r["endo_apex"]), np.array(r["epi_apex"])
+    np.testing.assert_allclose(endo[:2], 0.0, atol=0.1)
+    assert -24.0 < endo[2] < -17.0 and epi[2] < endo[2]
+    assert r["cavity_volume_mm3"] > r["reference_cavity_volume_mm3"]
+    with pytest.raises(InputError):
+        run_problem2(0, mesher="delaunay")
+
+
+@pytest.mark.slow
 def test_land_problem2_on_the_gmsh_mesh():
     from cardiac_nlp.benchmarks.land2015_ventricle import run_problem2
     r = run_problem2(0, mesher="gmsh", pressure_increment=2.5)

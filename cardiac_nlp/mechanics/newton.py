@@ -72,8 +72,9 @@ class NewtonOptions:
     linear_solver: str | None = None
     #: step acceptance: "natural" (residual decrease or natural monotonicity) or "residual" (monotone ||R||)
     merit: str = "natural"
-    #: non-monotone watchdog: consecutive full steps that may raise ||R|| (up to ``watchdog_growth`` times the
-    #: best residual so far) before Newton returns to the best state and backtracks; 0 = monotone
+    #: non-monotone watchdog: a full step may raise ||R|| (up to ``watchdog_growth`` times the best residual so
+    #: far) if Newton gets below the best residual within ``watchdog`` iterations; otherwise it returns to the
+    #: best state and continues monotonically; 0 = monotone
     watchdog: int = 3
     watchdog_growth: float = 1e4
 
@@ -154,11 +155,12 @@ def newton_solve(problem: MechanicsProblem, w0: np.ndarray, inputs: Inputs | Non
     last = None  # (dw, dw_bar, lambda) of a damped previous iteration, for the a-priori damping estimate
     watchdog = opt.watchdog if opt.line_search else 0
     best = (w, rn)  # the watchdog's reference: the state with the smallest residual so far
-    relaxed = 0
+    relaxed = 0  # iterations since a relaxed step left the best state (0: monotone so far)
     while rn > tol and it < opt.max_iter:
         it += 1
-        if relaxed >= watchdog > 0 and rn > (1 - 1e-4) * best[1]:
-            # the relaxed full steps made no progress: back to the best state, monotone from here on
+        if watchdog > 0 and relaxed >= watchdog:
+            # the relaxed step was not followed by progress within the watchdog's iterations: back to the best
+            # state, monotone from here on
             w = best[0]
             lin = problem.evaluate(w, inputs)
             n_eval += 1
@@ -174,8 +176,9 @@ def newton_solve(problem: MechanicsProblem, w0: np.ndarray, inputs: Inputs | Non
             return NewtonResult(w, False, it, rn, history, fac, n_eval, damping)
         lin.release_point_data()
         step = None
+        entered = False
         tried_full = False
-        if watchdog > 0 and relaxed < watchdog and last is None:
+        if watchdog > 0 and relaxed == 0 and last is None:
             tried_full = True
             # non-monotone full step: accepted when admissible and not absurdly worse than the best state
             w_try = w.copy()
@@ -184,9 +187,9 @@ def newton_solve(problem: MechanicsProblem, w0: np.ndarray, inputs: Inputs | Non
             n_eval += 1
             rn_try = float(np.linalg.norm(lin_try.residual)) if lin_try.admissible else math.inf
             if rn_try <= (1 - 1e-4) * best[1] or rn_try < opt.atol:
-                step, relaxed = _Step(w_try, lin_try, 1.0, 0), 0
+                step = _Step(w_try, lin_try, 1.0, 0)
             elif rn_try <= opt.watchdog_growth * best[1]:
-                step, relaxed = _Step(w_try, lin_try, 1.0, 0), relaxed + 1
+                step, relaxed, entered = _Step(w_try, lin_try, 1.0, 0), 1, True
             else:
                 del lin_try
         if step is None:
@@ -207,8 +210,10 @@ def newton_solve(problem: MechanicsProblem, w0: np.ndarray, inputs: Inputs | Non
         R = lin.residual
         rn = float(np.linalg.norm(R))
         history.append(rn)
-        if rn < best[1]:
+        if rn <= (1 - 1e-4) * best[1]:
             best, relaxed = (w, rn), 0
+        elif relaxed and not entered:
+            relaxed += 1
         last = (dw, step.dw_bar, lam) if lam < 1.0 and step.dw_bar is not None else None
     converged = rn <= tol
     return NewtonResult(w, converged, it, rn, history, fac, n_eval, damping, linearization=lin)
