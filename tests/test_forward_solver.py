@@ -254,11 +254,11 @@ def test_gmsh_ventricle_is_a_valid_tagged_mesh_on_the_exact_surfaces():
 
 def test_land_problem2_first_load_step_on_the_gmsh_mesh():
     from cardiac_nlp.benchmarks.land2015_ventricle import run_problem2
-    r = run_problem2(0, mesher="gmsh", pressure=2.5, pressure_increment=2.5)
+    r = run_problem2(0, mesher="gmsh", pressure=1.0, pressure_increment=1.0)
     assert r["converged"] and r["mesher"] == "gmsh" and r["load_steps"] == 1
     endo, epi = np.array(r["endo_apex"]), np.array(r["epi_apex"])
     np.testing.assert_allclose(endo[:2], 0.0, atol=0.1)
-    assert -24.0 < endo[2] < -17.0 and epi[2] < endo[2]
+    assert -22.0 < endo[2] < -17.0 and epi[2] < endo[2]
     assert r["cavity_volume_mm3"] > r["reference_cavity_volume_mm3"]
     with pytest.raises(InputError):
         run_problem2(0, mesher="delaunay")

@@ -80,14 +80,15 @@ def problem1(refinement: int = 1, *, pressure: float = PROBLEM1_PRESSURE, quadra
 
 
 def run_problem1(refinement: int = 1, *, pressure: float = PROBLEM1_PRESSURE, increments: int = 4,
-                 line_search: bool = False, linear_solver: str | None = None, quadrature_degree: int = 4) -> dict:
+                 line_search: bool = True, linear_solver: str | None = None, quadrature_degree: int = 4) -> dict:
     """Solve Problem 1 on the (10 k) x k x k mesh, k = ``refinement``.
 
-    Newton runs without the residual-norm line search by default (``line_search=False``; steps that invert
-    elements are still halved): for this slender beam the linearised step overshoots the residual norm once
-    and then converges quadratically (5 iterations per quarter load), while the monotone backtracking crawls
-    (about 11 heavily damped iterations per tenth of the load).  Failed increments are halved by the
-    continuation.
+    For this slender beam the first Newton step of a load increment raises the residual norm about 30-fold and
+    then converges quadratically: Newton's non-monotone watchdog takes that step (a monotone residual
+    backtracking would crawl, about 27 damped iterations for the first quarter load), and the tangent
+    predictor starts each later increment close to its solution, so the globalised solve takes as many
+    iterations as plain Newton (``line_search=False``: 5 for the first quarter load, 3-4 for the others).
+    Failed increments are halved by the continuation.
 
     Returns ``point`` (deformed position of the material point (10, 0.5, 1), mm), ``displacement`` there,
     ``deflection_z`` (= point z), ``dofs``, ``newton_iterations`` (total over the load increments), the mesh

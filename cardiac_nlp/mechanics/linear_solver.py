@@ -1,9 +1,13 @@
 """Sparse direct factorisations of the (non-symmetric) Taylor-Hood saddle-point systems.
 
 ``factorize(A)`` returns a :class:`Factorization` with ``solve`` and ``solve_transpose`` (the adjoint uses the
-transpose with the forward factorisation).  Backends: MKL PARDISO through ``pypardiso`` (default where it
-loads: fastest measured here, see ``scripts/bench_forward.py``), SciPy SuperLU (always available), UMFPACK if
-``scikit-umfpack`` is installed.  ``$CARDIAC_NLP_LINEAR_SOLVER`` or the ``method`` argument selects one.
+transpose with the forward factorisation).  Backends: MKL PARDISO (default where it loads: fastest measured
+here, see ``scripts/bench_forward.py``), called directly through ctypes on the MKL library that ``pypardiso``
+locates -- one symbolic analysis per sparsity pattern, then only the numeric refactorisation of each new
+tangent, on the CSR arrays the assembler shares between all tangents of a problem (no copies, no index
+conversion, the upper triangle of a symmetric tangent gathered through a precomputed index) --, SciPy SuperLU
+(always available), UMFPACK if ``scikit-umfpack`` is installed.  ``$CARDIAC_NLP_LINEAR_SOLVER`` or the
+``method`` argument selects one.
 """
 from __future__ import annotations
 

@@ -12,25 +12,31 @@
   giving up, with a cache of converged states keyed by the inputs.  Failure after ``max_halvings`` ends in
   :class:`~cardiac_nlp.errors.ConvergenceError`, which optimisers turn into an "infeasible point".
 
-Globalisation (``NewtonOptions.merit``).  The incompressible problem is a saddle point: the state w = (u, p)
-makes the Lagrangian  L = int psi(F) + p (J - 1)  stationary, not minimal, so L is no merit function (the
-Newton direction need not descend on it, and L is linear in p).  The residual norm ||R|| is a merit for any
-Newton direction, but it adds displacement rows (mN) to pressure rows (mm^3) and, far from the solution, it
-grows along Newton steps that do converge (the beam's first step, strongly stiffening exponential laws), so a
-monotone test on it backtracks steps that were good: Newton crawls.  The default merit ``"natural"`` therefore
-accepts a step of length lambda when either
+Globalisation (``NewtonOptions.merit``, ``watchdog``).  The incompressible problem is a saddle point: the
+state w = (u, p) makes the Lagrangian  L = int psi(F) + p (J - 1)  stationary, not minimal, so L is no merit
+function (the Newton direction need not descend on it, and L is linear in p).  The residual norm ||R|| is a
+merit for any Newton direction, but it adds displacement rows (mN) to pressure rows (mm^3) and, far from the
+solution, it grows along Newton steps that do converge (the Land beam's first step raises it 30-fold, then
+Newton converges quadratically), so a monotone test on it backtracks good steps: Newton crawls.  Therefore:
 
-  1. the residual decreases sufficiently: ||R(w + lambda dw)|| <= (1 - 1e-4 lambda) ||R(w)||  (no extra cost), or
-  2. the natural monotonicity test of affine-covariant Newton methods (Deuflhard 2004, NLEQ-ERR) holds:
-     the simplified Newton correction  dw_bar = -K(w)^{-1} R(w + lambda dw), one extra solve with the
-     factorisation at hand, is shorter than the Newton correction,  ||dw_bar|| <= (1 - lambda/4) ||dw||.
+  * non-monotone watchdog (Chamberlain et al. 1982): after a full step, the next full step is accepted when
+    it is admissible and ||R|| stays below ``watchdog_growth`` times the best residual so far; if Newton is
+    not below the best residual again within ``watchdog`` iterations it returns to that best state and goes
+    on monotonically.  Plain Newton's speed where plain Newton converges, a safeguard where it does not.
+  * otherwise a backtracking line search whose default merit ``"natural"`` accepts a step of length lambda
+    when either the residual decreases sufficiently, ||R(w + lambda dw)|| <= (1 - 1e-4 lambda) ||R(w)||, or
+    the natural monotonicity test of affine-covariant Newton methods (Deuflhard 2004, NLEQ-ERR) holds: the
+    simplified Newton correction dw_bar = -K(w)^{-1} R(w + lambda dw) (one extra solve with the factorisation
+    at hand) is shorter than the Newton correction, ||dw_bar|| <= (1 - lambda/4) ||dw||.  This test lives in
+    the state space, where it is invariant to the scaling of the equations; the norm weighs the displacement
+    and pressure blocks by the size of their Newton corrections, so it is free of units.  A rejected step is
+    shortened to Deuflhard's estimate lambda' = lambda^2 ||dw|| / (2 ||dw_bar - (1 - lambda) dw||), kept in
+    [lambda/4, lambda/2]; after a damped step the next one starts from Deuflhard's a-priori estimate, at
+    least twice the last damping.
 
-Test 2 measures the step in the state space, where it is invariant to the scaling of the equations; the norm
-weighs the displacement and the pressure blocks by the size of their Newton corrections, so it is also free of
-units.  A rejected step is shortened to Deuflhard's estimate lambda' = lambda^2 ||dw|| / (2 ||dw_bar - (1 -
-lambda) dw||), kept in [lambda/10, lambda/2], and the next iteration starts from the damping predicted from
-the last one.  ``merit="residual"`` is the plain monotone backtracking on ||R||; ``line_search=False``
-accepts every admissible step (J > 0 and finite), halving only steps that invert elements.
+``merit="residual"`` replaces the natural test by the plain monotone backtracking on ||R||; ``watchdog=0``
+makes the iteration monotone; ``line_search=False`` accepts every admissible step (J > 0 and finite),
+halving only steps that invert elements.
 
 Predictor (``ContinuationSolver(predictor=...)``).  ``"tangent"`` (default): the Euler predictor
 w + dw_pred, K dw_pred = -(R(w; new loads) + K_FD Delta w_D), solved with the factorisation of the last Newton
