@@ -55,12 +55,12 @@ MU = 1.0
 PROBE = (SIZE / 2, 0.0, SIZE)  # a vertex for even N: displacement compared between the codes
 
 
-def _best(fn, repeat: int) -> tuple[float, object]:
+def _best(fn, repeat: int, clock=time.perf_counter) -> tuple[float, object]:
     best, out = float("inf"), None
     for _ in range(max(repeat, 1)):
-        t0 = time.perf_counter()
+        t0 = clock()
         out = fn()
-        best = min(best, time.perf_counter() - t0)
+        best = min(best, clock() - t0)
     return best, out
 
 
@@ -121,11 +121,12 @@ def bench_ours(n: int, law: str = "ho", backends=("pardiso", "superlu"), repeat:
             continue
         opts = NewtonOptions(linear_solver=method, max_iter=50)
         pb.inputs = pb.with_inputs({"dirichlet:x1": start_x1})
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         res = newton_solve(pb, pb.zero_state(), pb.with_inputs({"dirichlet:x1": target_x1}), options=opts)
-        dt = time.perf_counter() - t0
+        dt, dc = time.perf_counter() - t0, time.process_time() - c0
         newton[method] = {"converged": bool(res.converged), "iterations": res.iterations, "seconds": dt,
-                          "per_iteration_s": dt / max(res.iterations, 1), "evaluations": res.evaluations,
+                          "per_iteration_s": dt / max(res.iterations, 1), "cpu_s": dc,
+                          "per_iteration_cpu_s": dc / max(res.iterations, 1), "evaluations": res.evaluations,
                           "damping": res.damping, "strategy": "one Newton solve from the unloaded state"}
         w_sol = res.w
     pb.inputs = pb.with_inputs({"dirichlet:x1": target_x1})
@@ -134,6 +135,7 @@ def bench_ours(n: int, law: str = "ho", backends=("pardiso", "superlu"), repeat:
     out["u_probe"] = evaluate_displacement(pb, w_sol, PROBE).tolist()
     # one iteration's assembly at the solution: point state, kernels, residual and tangent matrix
     out["assembly_s"], K = _best(lambda: pb.evaluate(w_sol).tangent(), repeat)
+    out["assembly_cpu_s"], _ = _best(lambda: pb.evaluate(w_sol).tangent(), repeat, time.process_time)
     R = pb.residual(w_sol)
     out["residual_s"], _ = _best(lambda: pb.residual(w_sol), repeat)
     fact = {}
@@ -146,8 +148,11 @@ def bench_ours(n: int, law: str = "ho", backends=("pardiso", "superlu"), repeat:
             f = ls.factorize(K, "pardiso", symmetric=pb.symmetric_tangent)
             first = time.perf_counter() - t0
             refac, f = _best(lambda: ls.factorize(K, "pardiso", symmetric=pb.symmetric_tangent), repeat)
+            refac_cpu, f = _best(lambda: ls.factorize(K, "pardiso", symmetric=pb.symmetric_tangent), repeat,
+                                 time.process_time)
             solve, _ = _best(lambda: f.solve(R), repeat)
-            fact["pardiso"] = {"analysis+factor_s": first, "factor_s": refac, "solve_s": solve,
+            fact["pardiso"] = {"analysis+factor_s": first, "factor_s": refac, "factor_cpu_s": refac_cpu,
+                               "solve_s": solve,
                                "mtype": "symmetric indefinite" if pb.symmetric_tangent else "non-symmetric"}
         else:
             tf, f = _best(lambda: ls.factorize(K, method), repeat)
@@ -168,6 +173,10 @@ def bench_ours(n: int, law: str = "ho", backends=("pardiso", "superlu"), repeat:
         floor = out["assembly_s"] + fact[main_method]["factor_s"]
         out["assembly_plus_refactor_s"] = floor
         out["overhead"] = nw["per_iteration_s"] / floor
+        if "factor_cpu_s" in fact[main_method]:  # the same ratio in CPU time: insensitive to other load
+            floor_cpu = out["assembly_cpu_s"] + fact[main_method]["factor_cpu_s"]
+            out["assembly_plus_refactor_cpu_s"] = floor_cpu
+            out["overhead_cpu"] = nw["per_iteration_cpu_s"] / floor_cpu
     return out
 
 
@@ -328,7 +337,8 @@ def main(argv=None) -> int:
     bench_ours(1, "ho", repeat=1), bench_ours(1, "neo-hookean", repeat=1)  # warm-up: kernels compiled
     if args.skfem_max_n:
         bench_skfem(1)
-    print(f"load average before: {os.getloadavg()[0]:.2f} (1 min)", flush=True)
+    print(f"load average before: {os.getloadavg()[0]:.2f} (1 min); ovh = s/it / (asm + refac) in wall time, "
+          f"ovhCPU the same in CPU time; ratio = ours / DOLFINx s/it (wall), ratioCPU in CPU time", flush=True)
     for n in ns:
         ho = bench_ours(n, "ho", repeat=args.repeat, newton_backends=[ls.default_method()])
         nh = bench_ours(n, "neo-hookean", repeat=args.repeat,
@@ -344,6 +354,8 @@ def main(argv=None) -> int:
             if ref and "skipped" not in ref:
                 nw = ours["newton"].get("pardiso") or next(iter(ours["newton"].values()))
                 row[f"ratio_{law}_vs_dolfinx"] = nw["per_iteration_s"] / ref["per_iteration_s"]
+                if ref.get("per_iteration_cpu_s"):
+                    row[f"ratio_{law}_vs_dolfinx_cpu"] = nw["per_iteration_cpu_s"] / ref["per_iteration_cpu_s"]
                 du = np.subtract(ref["u_probe"], ours["u_probe"])
                 row[f"{law}_u_probe_relative_difference"] = float(np.linalg.norm(du) / np.linalg.norm(ours["u_probe"]))
         if sk is not None:  # same neo-Hookean problem: the solutions must agree
@@ -384,8 +396,8 @@ def _print_row(row):
     global _HEADER_DONE
     if not _HEADER_DONE:
         print(f"{'N':>3} {'dofs':>7} {'law':>3} | {'it':>3} {'s/it':>7} {'asm':>7} {'refac':>7} {'solve':>7} "
-              f"{'ovh':>5} | {'DOLFINx':>7} {'it':>3} {'s/it':>7} {'asm':>7} {'factor':>7} | {'ratio':>6} "
-              f"{'du_rel':>8}")
+              f"{'ovh':>5} {'ovhCPU':>6} | {'DOLFINx':>7} {'it':>3} {'s/it':>7} {'asm':>7} {'factor':>7} | "
+              f"{'ratio':>6} {'rCPU':>6} {'du_rel':>8}")
         _HEADER_DONE = True
     for law, key, dkey in (("ho", "ours_ho", "dolfinx_ho"), ("nh", "ours_neo_hookean", "dolfinx_neo_hookean")):
         ours, ref = row[key], row[dkey]
@@ -393,13 +405,15 @@ def _print_row(row):
         fa = ours["factorization"].get("pardiso", {})
         line = (f"{row['n']:>3} {row['dofs']:>7} {law:>3} | {nw['iterations']:>3} {_f(nw['per_iteration_s'])} "
                 f"{_f(ours['assembly_s'])} {_f(fa.get('factor_s'))} {_f(fa.get('solve_s'))} "
-                f"{_f(ours.get('overhead'), '{:5.2f}')} | ")
+                f"{_f(ours.get('overhead'), '{:5.2f}')} {_f(ours.get('overhead_cpu'), '{:6.2f}')} | ")
         if ref and "skipped" not in ref:
             name = "ho" if law == "ho" else "neo_hookean"
             ratio = row.get(f"ratio_{name}_vs_dolfinx")
+            ratio_cpu = row.get(f"ratio_{name}_vs_dolfinx_cpu")
             du = row.get(f"{name}_u_probe_relative_difference", float("nan"))
             line += (f"{ref['factorization'][6:]:>7} {ref['iterations']:>3} {_f(ref['per_iteration_s'])} "
-                     f"{_f(ref['assembly_s'])} {_f(ref['factor_s'])} | {_f(ratio, '{:6.3f}')} {du:8.1e}")
+                     f"{_f(ref['assembly_s'])} {_f(ref['factor_s'])} | {_f(ratio, '{:6.3f}')} "
+                     f"{_f(ratio_cpu, '{:6.3f}')} {du:8.1e}")
         else:
             line += f"{'(DOLFINx skipped)':>35} |"
         print(line, flush=True)

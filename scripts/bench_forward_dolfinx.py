@@ -104,9 +104,9 @@ def run(case, factor: str) -> dict:
     events = ["SNESFunctionEval", "SNESJacobianEval", "MatLUFactorNum", "MatLUFactorSym", "MatCholFctrNum",
               "MatCholFctrSym", "MatSolve", "SNESLineSearch"]
     before = {e: PETSc.Log.Event(e).getPerfInfo() for e in events}
-    t1 = time.perf_counter()
+    t1, c1 = time.perf_counter(), time.process_time()
     problem.solve()
-    total = time.perf_counter() - t1
+    total, cpu = time.perf_counter() - t1, time.process_time() - c1
     snes = problem.solver
     its = int(snes.getIterationNumber())
     reason = int(snes.getConvergedReason())
@@ -126,7 +126,7 @@ def run(case, factor: str) -> dict:
     return {"code": "dolfinx", "factorization": f"mumps {'LDL^T' if factor == 'cholesky' else 'LU'}",
             "dofs": int(W.dofmap.index_map.size_global * W.dofmap.index_map_bs), "converged": reason > 0,
             "snes_reason": reason, "iterations": its, "setup_s": setup, "solve_s": total,
-            "per_iteration_s": total / max(its, 1),
+            "per_iteration_s": total / max(its, 1), "solve_cpu_s": cpu, "per_iteration_cpu_s": cpu / max(its, 1),
             "assembly_s": asm / max(perf["SNESJacobianEval"]["count"], 1),
             "residual_evaluations": perf["SNESFunctionEval"]["count"],
             "jacobian_evaluations": perf["SNESJacobianEval"]["count"],
