@@ -25,6 +25,18 @@ Measured (isochoric default, P2-P1, quadrature degree 4; levels of :data:`LAND_L
   2      1,012    21,697      -26.465        -28.134     10,525    |     -12.081       -15.686     1,798
   3      2,795    62,114      -26.540        -28.217     10,643    |     -12.191       -15.565     1,796
 
+Problem 2 on the graded gmsh mesh (``mesher="gmsh"``, :data:`~cardiac_nlp.geometry.gmsh_ventricle.GMSH_LAND_LEVELS`,
+``scripts/land_refinement.py``):
+
+  level  size mm  vertices   dofs   P2 endo apex z  epi apex z  cavity mm^3
+  0        3.0       394     7,375      -26.488        -28.071     10,455
+  1        2.2       723    13,725      -26.567        -28.238     10,613
+  2        1.6     1,640    32,867      -26.592        -28.254     10,660
+
+With a fifth of the dofs (13,725) the gmsh mesh is nearer the fine-mesh limit than structured level 3 (62,114);
+at 32,867 dofs it matches fenicsx-pulse on its gmsh mesh (36,367 dofs: -26.571 / -28.240 mm, 10,656 mm^3).
+The structured mesh converges slowly because its cells stretch along the meridians away from the apex fan.
+
 (reference cavity at rest 2,402 / 2,446 mm^3 on levels 1 / 2, analytic 2,492 mm^3).  Problem 2 converges
 towards about -26.6 mm, 0.6 mm (2 %) above the quoted -27.2 mm.  Problem 3 gives -12.1 to -12.2 mm (the
 endocardial apex sits on the axis where the analytic fibre rule is singular, so it converges erratically; the
