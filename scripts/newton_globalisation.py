@@ -98,7 +98,7 @@ def case_cube(variant, n=4):
     res = newton_solve(pb, pb.zero_state(), pb.with_inputs({"dirichlet:x1": target}),
                        _newton(variant, max_iter=50))
     return {"dofs": pb.space.n_dofs, "iterations_per_step": [res.iterations], "converged": bool(res.converged),
-            "damping": res.damping}
+            "damping": res.damping, "cube_evaluations": res.evaluations}
 
 
 CASES = {"lv": case_lv, "beam": case_beam, "cube": case_cube}
@@ -123,7 +123,7 @@ def main(argv=None) -> int:
                     r = CASES[case](VARIANTS[name])
                 except Exception as exc:  # a variant that fails is a result too
                     r = {"error": f"{type(exc).__name__}: {exc}"}
-            r["evaluations"] = c.evaluations
+            r["evaluations"] = r.pop("cube_evaluations", c.evaluations)
             r["seconds"] = time.perf_counter() - t0
             out[f"{case}: {name}"] = r
             its = r.get("iterations_per_step")
