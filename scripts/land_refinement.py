@@ -80,6 +80,7 @@ def figure(done: dict, path: str) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
 
     fig, axes = plt.subplots(1, 3, figsize=(13, 4))
     quantities = [("endo_apex_z", "endocardial apex z (mm)"), ("epi_apex_z", "epicardial apex z (mm)"),
@@ -96,6 +97,7 @@ def figure(done: dict, path: str) -> None:
             ax.semilogx(dofs, vals[q], style, label=f"cardiac-nlp, {mesher} mesh")
     for ax, (q, label) in zip(axes, quantities):
         ax.semilogx([PULSE_GMSH["dofs"]], [PULSE_GMSH[q]], "k*", ms=11, label="fenicsx-pulse, gmsh mesh")
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         ax.set_xlabel("dofs (P2-P1)")
         ax.set_ylabel(label)
         ax.grid(True, which="both", alpha=0.3)
