@@ -185,7 +185,8 @@ def default_dolfinx_python() -> str:
     return os.environ.get("DOLFINX_PYTHON", str(Path.home() / ".venvs" / "dolfinx" / "bin" / "python"))
 
 
-def bench_dolfinx(n: int, law: str, python: str, factors=("lu", "cholesky"), timeout: float = 3600) -> dict:
+def bench_dolfinx(n: int, law: str, python: str, factors=("lu", "cholesky"), timeout: float = 3600,
+                  switch: str = "Cbar") -> dict:
     """The same problem in DOLFINx, run by ``python`` (a Python with dolfinx); {"skipped": reason} if absent."""
     import subprocess
     import tempfile
@@ -204,7 +205,7 @@ def bench_dolfinx(n: int, law: str, python: str, factors=("lu", "cholesky"), tim
         np.savez(case, points=mesh.points, cells=mesh.cells, quad_points=xi, quad_weights=wq, quad_degree=4,
                  law="ho" if law == "ho" else "neo-hookean", param_names=list(params),
                  param_values=list(params.values()), size=SIZE, shift=SHIFT, probe=list(PROBE), atol=1e-10,
-                 rtol=1e-11, max_iter=50, switch="Cbar", factors=list(factors))
+                 rtol=1e-11, max_iter=50, switch=switch, factors=list(factors))
         env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
         proc = subprocess.run([python, str(worker), str(case), str(out)], capture_output=True, text=True,
                               env=env, timeout=timeout)
@@ -330,6 +331,9 @@ def main(argv=None) -> int:
     ap.add_argument("--superlu-newton-max-n", type=int, default=4,
                     help="largest N of the neo-Hookean Newton solve with SuperLU (default 4)")
     ap.add_argument("--repeat", type=int, default=2, help="repetitions of the timed kernels (best of)")
+    ap.add_argument("--switch-on-c", action="store_true",
+                    help="also solve HO in DOLFINx with the fibre/sheet switch on I4(C) instead of I4(Cbar) and "
+                         "print how far that moves the shared vertex")
     ap.add_argument("--json", metavar="PATH", help="write all results as JSON")
     args = ap.parse_args(argv)
     ns = [int(v) for v in args.n.split(",") if v]
@@ -350,6 +354,13 @@ def main(argv=None) -> int:
         sk = bench_skfem(n) if n <= args.skfem_max_n else None
         row = {"n": n, "dofs": ho["dofs"], "ours_ho": ho, "ours_neo_hookean": nh, "dolfinx_ho": dx_ho,
                "dolfinx_neo_hookean": dx_nh, "skfem": sk, "load_average": os.getloadavg()[0]}
+        if args.switch_on_c and not args.no_dolfinx:
+            dx_c = bench_dolfinx(n, "ho", args.dolfinx_python, factors=("lu",), switch="C")
+            row["dolfinx_ho_switch_on_C"] = dx_c
+            if "skipped" not in dx_c:
+                du = np.subtract(dx_c["u_probe"], ho["u_probe"])
+                row["ho_switch_on_C_u_probe_relative_difference"] = float(np.linalg.norm(du)
+                                                                          / np.linalg.norm(ho["u_probe"]))
         for law, ours, ref in (("ho", ho, dx_ho), ("neo_hookean", nh, dx_nh)):
             if ref and "skipped" not in ref:
                 nw = ours["newton"].get("pardiso") or next(iter(ours["newton"].values()))
@@ -417,6 +428,9 @@ def _print_row(row):
         else:
             line += f"{'(DOLFINx skipped)':>35} |"
         print(line, flush=True)
+    if "ho_switch_on_C_u_probe_relative_difference" in row:
+        print(f"{row['n']:>3} HO with the switch on I4(C) in DOLFINx (ours: on I4(Cbar)): shared vertex moves by "
+              f"{row['ho_switch_on_C_u_probe_relative_difference']:.2e} (relative)", flush=True)
     if row.get("skfem"):
         sk = row["skfem"]
         print(f"    scikit-fem neo-Hookean: {sk['newton_iterations']} it, {sk['per_iteration_s']:.3f} s/it, "
