@@ -31,6 +31,7 @@ from cardiac_nlp.mechanics.newton import ContinuationSolver, NewtonOptions, newt
 
 VARIANTS = {
     "plain Newton (no line search), no predictor": dict(line_search=False, predictor="none"),
+    "plain Newton (no line search), tangent predictor": dict(line_search=False, predictor="tangent"),
     "monotone ||R|| backtracking, no predictor": dict(merit="residual", predictor="none"),
     "monotone ||R|| backtracking, tangent predictor": dict(merit="residual", predictor="tangent"),
     "natural merit, tangent predictor (default)": dict(merit="natural", predictor="tangent"),
