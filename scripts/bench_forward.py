@@ -330,6 +330,10 @@ def main(argv=None) -> int:
     ap.add_argument("--skfem-max-n", type=int, default=0, help="largest N solved with scikit-fem (default 0: none)")
     ap.add_argument("--superlu-newton-max-n", type=int, default=4,
                     help="largest N of the neo-Hookean Newton solve with SuperLU (default 4)")
+    ap.add_argument("--superlu-max-n", type=int, default=8,
+                    help="largest N whose tangent is also factorised with SuperLU for comparison (default 8)")
+    ap.add_argument("--dolfinx-factors", default="lu,cholesky",
+                    help="MUMPS factorisations run in DOLFINx: lu, cholesky (LDL^T) or both (default lu,cholesky)")
     ap.add_argument("--repeat", type=int, default=2, help="repetitions of the timed kernels (best of)")
     ap.add_argument("--switch-on-c", action="store_true",
                     help="also solve HO in DOLFINx with the fibre/sheet switch on I4(C) instead of I4(Cbar) and "
@@ -337,6 +341,9 @@ def main(argv=None) -> int:
     ap.add_argument("--json", metavar="PATH", help="write all results as JSON")
     args = ap.parse_args(argv)
     ns = [int(v) for v in args.n.split(",") if v]
+    factors = tuple(v for v in args.dolfinx_factors.split(",") if v)
+    if not factors or set(factors) - {"lu", "cholesky"}:
+        ap.error(f"--dolfinx-factors takes lu, cholesky or both, got '{args.dolfinx_factors}'")
     rows = []
     bench_ours(1, "ho", repeat=1), bench_ours(1, "neo-hookean", repeat=1)  # warm-up: kernels compiled
     if args.skfem_max_n:
@@ -344,13 +351,14 @@ def main(argv=None) -> int:
     print(f"load average before: {os.getloadavg()[0]:.2f} (1 min); ovh = s/it / (asm + refac) in wall time, "
           f"ovhCPU the same in CPU time; ratio = ours / DOLFINx s/it (wall), ratioCPU in CPU time", flush=True)
     for n in ns:
-        ho = bench_ours(n, "ho", repeat=args.repeat, newton_backends=[ls.default_method()])
-        nh = bench_ours(n, "neo-hookean", repeat=args.repeat,
+        backends = ("pardiso", "superlu") if n <= args.superlu_max_n else ("pardiso",)
+        ho = bench_ours(n, "ho", backends=backends, repeat=args.repeat, newton_backends=[ls.default_method()])
+        nh = bench_ours(n, "neo-hookean", backends=backends, repeat=args.repeat,
                         newton_backends=None if n <= args.superlu_newton_max_n else [ls.default_method()])
         dx_ho = dx_nh = None
         if not args.no_dolfinx:
-            dx_nh = bench_dolfinx(n, "neo-hookean", args.dolfinx_python)
-            dx_ho = bench_dolfinx(n, "ho", args.dolfinx_python)
+            dx_nh = bench_dolfinx(n, "neo-hookean", args.dolfinx_python, factors=factors)
+            dx_ho = bench_dolfinx(n, "ho", args.dolfinx_python, factors=factors)
         sk = bench_skfem(n) if n <= args.skfem_max_n else None
         row = {"n": n, "dofs": ho["dofs"], "ours_ho": ho, "ours_neo_hookean": nh, "dolfinx_ho": dx_ho,
                "dolfinx_neo_hookean": dx_nh, "skfem": sk, "load_average": os.getloadavg()[0]}
