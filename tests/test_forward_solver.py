@@ -134,6 +134,22 @@ def test_pardiso_on_the_fixed_pattern(symmetric):
         ls.factorize(bad, "pardiso", symmetric=symmetric)
 
 
+@pytest.mark.skipif(not ls.available("pardiso"), reason="pypardiso/MKL not available")
+def test_pardiso_symmetric_indefinite_falls_back_to_bunch_kaufman_on_a_zero_pivot():
+    # two 2x2 saddle blocks with zero diagonals (stored): in any order the first 1x1 pivot is zero, diagonal
+    # pivoting must perturb it, the factorisation is redone with Bunch-Kaufman 2x2 pivots and the solve is exact
+    dense = np.array([[0.0, 1.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 2.0], [0.0, 0.0, 2.0, 0.0]])
+    K = sp.csr_matrix(dense + np.eye(4))
+    K.setdiag(0.0)  # the diagonal stays in the pattern, with zero values
+    assert K.nnz == 8 and np.array_equal(K.toarray(), dense)
+    b = np.array([1.0, -2.0, 0.5, 3.0])
+    ls.PardisoFactorization._handles.clear()
+    f = ls.factorize(K, "pardiso", symmetric=True)
+    x = f.solve(b)
+    np.testing.assert_allclose(K @ x, b, rtol=1e-12, atol=1e-12)
+    assert f._h.solver.iparm[20] == 1
+
+
 # ----------------------------------------------------------------------------------------- Newton
 def test_newton_options_reject_an_unknown_merit():
     with pytest.raises(InputError):

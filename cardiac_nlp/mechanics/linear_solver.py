@@ -71,8 +71,12 @@ class _MKLPardiso:
     Phase 11 (ordering and symbolic factorisation) runs once per pattern; :meth:`factorize` runs the numeric
     phase 22 on new values and :meth:`solve` the phase 33 substitutions.  Settings: METIS nested dissection,
     pivot perturbation 1e-13 (non-symmetric, with scaling and weighted matching) or 1e-8 (symmetric
-    indefinite, Bunch-Kaufman pivoting), automatic iterative refinement when pivots were perturbed.  The MKL
-    library is the one pypardiso finds.
+    indefinite), automatic iterative refinement when pivots were perturbed.  Symmetric indefinite matrices are
+    factorised with 1x1 diagonal pivots (on the P2-P1 tangents METIS places every pressure dof after the
+    displacement dofs it couples to, so its pivot is a nonzero Schur complement; 1.6-1.7x faster than
+    Bunch-Kaufman at N = 8 of the shear cube, same residual); a factorisation that had to perturb a pivot is
+    redone with Bunch-Kaufman pivoting, which the handle then keeps.  The MKL library is the one pypardiso
+    finds.
     """
 
     _lib = None
@@ -105,7 +109,7 @@ class _MKLPardiso:
         ip[9] = 13 if mtype == 11 else 8  # pivot perturbation 10^-iparm[9]
         ip[10] = ip[12] = 1 if mtype == 11 else 0  # scaling and weighted matching (non-symmetric)
         ip[17] = -1  # report nnz of the factors
-        ip[20] = 1  # Bunch-Kaufman pivoting (symmetric indefinite)
+        ip[20] = 0  # symmetric indefinite: 1x1 diagonal pivots (Bunch-Kaufman after a perturbed pivot)
         ip[34] = 1  # zero-based indices
         self.iparm = ip
         self.perm = np.zeros(max(self.n, 1), dtype=np.int32)
@@ -137,6 +141,9 @@ class _MKLPardiso:
             raise SolverError("tangent matrix has NaN or infinite entries")
         z = np.zeros(1)
         self._call(22, data, z, z, 1)
+        if self.mtype == -2 and self.iparm[20] == 0 and self.iparm[13] > 0:
+            self.iparm[20] = 1  # a perturbed 1x1 pivot: Bunch-Kaufman from here on
+            self._call(12, data, z, z, 1)
         self._data = data  # PARDISO's iterative refinement reads the matrix during phase 33
         self.generation += 1
         return self.generation
