@@ -117,6 +117,12 @@ class NewtonResult:
         self.__dict__["_tangent"] = K
 
 
+def _norm(v: np.ndarray) -> float:
+    """||v||; inf (without a warning) for a trial state whose residual entries are finite but square to overflow."""
+    with np.errstate(over="ignore"):
+        return float(np.linalg.norm(v))
+
+
 def _block_weights(problem: MechanicsProblem, dw: np.ndarray) -> np.ndarray:
     """Weights of the free dofs making the displacement and pressure blocks of ``dw`` equally long."""
     is_p = problem.free >= problem.space.n_u
@@ -153,7 +159,7 @@ def newton_solve(problem: MechanicsProblem, w0: np.ndarray, inputs: Inputs | Non
     lin = problem.evaluate(w, inputs)
     n_eval += 1
     R = lin.residual
-    r0 = rn = float(np.linalg.norm(R))
+    r0 = rn = _norm(R)
     history = [rn]
     if not np.isfinite(rn) or lin.min_jacobian <= 0:
         return NewtonResult(w, False, it, rn, history, fac, n_eval, damping)
@@ -191,7 +197,7 @@ def newton_solve(problem: MechanicsProblem, w0: np.ndarray, inputs: Inputs | Non
             w_try[free] += dw
             lin_try = problem.evaluate(w_try, inputs)
             n_eval += 1
-            rn_try = float(np.linalg.norm(lin_try.residual)) if lin_try.admissible else math.inf
+            rn_try = _norm(lin_try.residual) if lin_try.admissible else math.inf
             if rn_try <= (1 - 1e-4) * best[1] or rn_try < opt.atol:
                 step = _Step(w_try, lin_try, 1.0, 0)
             elif rn_try <= opt.watchdog_growth * best[1]:
@@ -214,7 +220,7 @@ def newton_solve(problem: MechanicsProblem, w0: np.ndarray, inputs: Inputs | Non
         damping.append(lam)
         w, lin = step.w, step.linearization
         R = lin.residual
-        rn = float(np.linalg.norm(R))
+        rn = _norm(R)
         history.append(rn)
         if rn <= (1 - 1e-4) * best[1]:
             best, relaxed = (w, rn), 0
@@ -251,7 +257,7 @@ def _line_search(problem: MechanicsProblem, w, dw, R, rn, fac: Factorization, in
             continue
         if not opt.line_search:
             return _Step(w_try, lin, lam, n)
-        rn_try = float(np.linalg.norm(lin.residual))
+        rn_try = _norm(lin.residual)
         decrease = rn_try <= (1 - 1e-4 * lam) * rn or rn_try < opt.atol
         if opt.merit == "residual":
             if decrease:
