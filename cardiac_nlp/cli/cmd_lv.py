@@ -6,6 +6,7 @@
 * ``lv inflate`` -- passive inflation with the thesis's boundary conditions (u_z = 0 on the base, basal
   springs, endocardial pressure; Paper II eq. 3.3): cavity volume (eq. 3.13) and AHA-segment strains
   (eq. 3.11) per pressure step, with the deformed mesh as VTU/XDMF and a figure.
+* ``lv synthetic --case stiffness`` and ``lv fit-stiffness`` -- Paper III (:mod:`cardiac_nlp.cli.lv_stiffness`).
 """
 from __future__ import annotations
 
@@ -149,3 +150,8 @@ def register(subparsers) -> None:
     f.add_argument("--spring", type=float, default=1.0, help="basal spring stiffness (kPa/mm, default 1.0)")
     add_output_options(f)
     f.set_defaults(handler=inflate_handler)
+
+    # ---- Paper III: heterogeneous stiffness and the unloaded geometry (cardiac_nlp.cli.lv_stiffness)
+    from cardiac_nlp.cli.lv_stiffness import register_stiffness_commands
+
+    register_stiffness_commands(sub)

@@ -20,18 +20,28 @@ from .problem import MechanicsProblem
 
 def adjoint_solve(problem: MechanicsProblem, result: NewtonResult, rhs_free: np.ndarray) -> np.ndarray:
     """lam with K_FF(w*)^T lam = rhs (rhs may be (n_free,) or (n_free, m))."""
+    return _solve_at_state(problem, result, rhs_free, transpose=True)
+
+
+def sensitivity_solve(problem: MechanicsProblem, result: NewtonResult, rhs_free: np.ndarray) -> np.ndarray:
+    """x with K_FF(w*) x = rhs, the forward-sensitivity twin of :func:`adjoint_solve` (e.g. rhs = -dR/dq
+    with one column per input gives dw_F/dq)."""
+    return _solve_at_state(problem, result, rhs_free, transpose=False)
+
+
+def _solve_at_state(problem: MechanicsProblem, result: NewtonResult, rhs_free: np.ndarray, transpose: bool):
     K = getattr(result, "tangent", None)
     if K is None:
         _, K = problem.residual_and_tangent(result.w)
     fac = result.factorization
     if fac is not None:
         try:
-            return solve_with_refinement(K, fac, rhs_free, transpose=True)[0]
+            return solve_with_refinement(K, fac, rhs_free, transpose=transpose)[0]
         except SolverError:
             pass
     fac = factorize(K, symmetric=problem.symmetric_tangent)
     result.factorization = fac
-    return fac.solve_transpose(rhs_free)
+    return fac.solve_transpose(rhs_free) if transpose else fac.solve(rhs_free)
 
 
 def total_derivative(problem: MechanicsProblem, result: NewtonResult, dt_dw_full: np.ndarray,

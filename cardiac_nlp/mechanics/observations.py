@@ -27,6 +27,11 @@
   pointwise and then average (identical when e_k is constant on the segment).  Integrals are over the
   reference configuration.
 
+* :class:`RelativeDeformation` -- eq. 4.5 with *both* states variable: the segment averages of
+  e_k . F F_0^{-1} e_k where F_0 is the deformation gradient of a second state w_0 (the simulated image
+  configuration) rather than a constant.  Nonlinear in w_0; :meth:`RelativeDeformation.jacobians` gives the
+  exact sparse Jacobians with respect to both states.
+
 * :func:`stack_observations` -- concatenate several observations into one vector and one sparse Jacobian.
 
 * :func:`lv_boundary_conditions` -- the thesis's LV conditions (eq. 3.3 / 4.4): u_z = 0 on the base
@@ -284,6 +289,88 @@ class RegionalStrain:
 
     def evaluate(self, w):
         return self.values(w), self.jacobian(w)
+
+    def input_derivative(self, w, names: Iterable[str]) -> dict:
+        return {n: 0.0 for n in names}
+
+
+class RelativeDeformation:
+    """Segment averages d_{k,j} = 1/|Omega_j| int_{Omega_j} e_k . F F_0^{-1} e_k dX of two states (eq. 4.5).
+
+    F = I + Grad u(w) and F_0 = I + Grad u(w_0) on the same reference; the directions e_k live in the
+    configuration of w_0 (the image, for Paper III's strains measured from the first image).  With
+    g_k = F_0^{-1} e_k and h_k = F_0^{-T} F^T e_k the variations are
+
+        d(e_k . F g_k)/du   = e_k . Grad(du) g_k,
+        d(e_k . F g_k)/du_0 = -h_k . Grad(du_0) g_k,
+
+    both on the sparsity pattern of :class:`RegionalStrain` (segment rows x displacement dofs of the cells).
+    Parameters as for :class:`RegionalStrain` (``segments``, ``directions``, ``segment_ids``,
+    ``direction_names``); observations are segment-major.
+    """
+
+    def __init__(self, problem, segments, directions, *, segment_ids: Sequence[int] | None = None,
+                 direction_names: Sequence[str] = DIRECTION_NAMES, quadrature_degree: int | None = None):
+        self._layout = layout = RegionalStrain(problem, segments, directions, kind="deformation",
+                                               segment_ids=segment_ids, direction_names=direction_names,
+                                               quadrature_degree=quadrature_degree)
+        self.space = layout.space
+        self.cq = layout.cq
+        self.segment_ids = layout.segment_ids
+        self.direction_names = layout.direction_names
+        self.segment_volumes = layout.segment_volumes
+        self.n_obs = layout.n_obs
+        self.labels = layout.labels
+
+    def _gradients(self, w):
+        L = self._layout
+        u = np.asarray(w, float)[: self.space.n_u].reshape(-1, 3)
+        k = L._keep
+        return np.einsum("cai,cqaj->cqij", u[self.cq.cell_nodes[k]], self.cq.dN[k], optimize=True)
+
+    def _parts(self, w0, w):
+        H0 = self._gradients(w0)
+        H = self._gradients(w)
+        eye = np.eye(3)
+        G = np.linalg.inv(H0 + eye)  # F_0^{-1}
+        E = self._layout._E[self._layout._keep]  # (nk, nq, nd, 3)
+        g = np.einsum("cqij,cqkj->cqki", G, E)  # F_0^{-1} e_k
+        Fg = g + np.einsum("cqij,cqkj->cqki", H, g)  # F F_0^{-1} e_k
+        return E, g, Fg, H, G
+
+    def _scatter(self, local):
+        """Sum (nk, nd) cell integrals into segment-major observations (divided by segment volumes)."""
+        L = self._layout
+        out = np.zeros(self.n_obs)
+        np.add.at(out, L._rows[:, :, 0].ravel(), (local * L._scale[:, None]).ravel())
+        return out
+
+    def values(self, w0, w) -> np.ndarray:
+        """(n_obs,) segment-major d_{k,j}; equal to 1 when w = w0."""
+        E, _, Fg, _, _ = self._parts(w0, w)
+        dx = self.cq.dx[self._layout._keep]
+        return self._scatter(np.einsum("cq,cqki,cqki->ck", dx, E, Fg))
+
+    def table(self, w0, w) -> np.ndarray:
+        return self.values(w0, w).reshape(len(self.segment_ids), len(self.direction_names))
+
+    def _matrix(self, left, g):
+        L = self._layout
+        dN = self.cq.dN[L._keep]
+        dx = self.cq.dx[L._keep]
+        loc = np.einsum("cq,cqki,cqaj,cqkj->ckai", dx, left, dN, g, optimize=True)
+        V = loc.reshape(len(loc), -1, 30) * L._scale[:, None, None]
+        J = sp.csr_matrix((V.ravel(), (L._rows.ravel(), L._cols.ravel())), shape=L.B.shape)
+        J.sum_duplicates()
+        return J
+
+    def jacobians(self, w0, w) -> tuple[sp.csr_matrix, sp.csr_matrix]:
+        """(d values / d w_0, d values / d w), each (n_obs, n_dofs) sparse, zero on pressure dofs."""
+        E, g, Fg, H, G = self._parts(w0, w)
+        # h_k = F_0^{-T} F^T e_k = G^T (e_k + H^T e_k)
+        FtE = E + np.einsum("cqji,cqkj->cqki", H, E)
+        h = np.einsum("cqji,cqkj->cqki", G, FtE)
+        return -self._matrix(h, g), self._matrix(E, g)
 
     def input_derivative(self, w, names: Iterable[str]) -> dict:
         return {n: 0.0 for n in names}

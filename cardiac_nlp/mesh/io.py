@@ -164,6 +164,42 @@ def read_mesh(path, marker_names: Mapping[str, int] | None = None, *, fix_orient
     return mesh
 
 
+def read_mesh_arrays(path) -> dict[str, dict[str, np.ndarray]]:
+    """The float point and tetrahedron arrays of a .vtu/.xdmf file: ``{"point": {name: (nv, ...)},
+    "cell": {name: (n_tets, ...)}}`` (vertex rows in the order :func:`read_mesh` keeps them: points used by
+    no tetrahedron dropped).  Markers and integer arrays are left out; .msh files hold no arrays."""
+    path = Path(path)
+    ext = _ext(path)
+    out: dict[str, dict[str, np.ndarray]] = {"point": {}, "cell": {}}
+    if ext == ".msh":
+        return out
+    import meshio
+    sink = io.StringIO()
+    try:
+        with contextlib.redirect_stdout(sink), contextlib.redirect_stderr(sink):
+            m = meshio.read(str(path), file_format="vtu" if ext == ".vtu" else "xdmf")
+    except (Exception, SystemExit) as exc:
+        raise MeshError(f"cannot read {ext} mesh ({type(exc).__name__})", source=str(path),
+                        fix="check that the file is a valid, complete mesh file") from None
+    tet_blocks = [i for i, c in enumerate(m.cells) if c.type in ("tetra", "tetra10")]
+    if not tet_blocks:
+        return out
+    cells = np.vstack([m.cells[i].data[:, :4] for i in tet_blocks])
+    used = np.zeros(len(m.points), bool)
+    used[cells.ravel()] = True
+    for k, v in (m.point_data or {}).items():
+        v = np.asarray(v)
+        if np.issubdtype(v.dtype, np.floating) and v.shape[0] == len(m.points):
+            out["point"][k] = v[used]
+    for k, blocks in (m.cell_data or {}).items():
+        if k in MARKER_KEYS:
+            continue
+        arr = [np.asarray(blocks[i]) for i in tet_blocks]
+        if all(np.issubdtype(a.dtype, np.floating) for a in arr):
+            out["cell"][k] = np.concatenate(arr, axis=0)
+    return out
+
+
 # ------------------------------------------------------------------------------------------------ writing
 def _names_xml_vtu(names: Mapping[str, tuple[int, int]]) -> str:
     arrays = "".join(f'<DataArray type="Int64" Name="{k}" NumberOfTuples="2" format="ascii">{v[0]} {v[1]}'
@@ -291,4 +327,4 @@ def write_fields(path, mesh: TetMesh, fields: Mapping[str, np.ndarray]) -> Path:
     return path
 
 
-__all__ = ["read_mesh", "write_mesh", "write_fields"]
+__all__ = ["read_mesh", "read_mesh_arrays", "write_mesh", "write_fields"]

@@ -8,6 +8,9 @@ Two CSV files, both keyed by the measurement time:
 * **pressure / volume** -- ``time, pressure_kPa, volume_mL``: one row per time point; ``volume_mL`` may be
   empty where no volume was measured.
 
+An optional third file, **scar fractions** -- ``segment, scar_fraction``: the fraction (0-1) of each AHA
+segment's volume that is scar (late-gadolinium-enhancement MRI, thesis Fig. 4.2); :func:`read_scar_fractions`.
+
 ``time`` is any increasing number (seconds, or the index of the measurement point); the strain file's times
 must all appear in the pressure file.  :class:`LVMeasurements` joins both into arrays over the time points.
 Every schema error is one line naming the file, the row (1-based, header = row 1) and the column, with the fix.
@@ -32,6 +35,7 @@ DIRECTION_ALIASES = {"c": "c", "circ": "c", "circumferential": "c", "r": "r", "r
 N_SEGMENTS = 17
 STRAIN_COLUMNS = ("time", "segment", "direction", "strain")
 VOLUME_COLUMNS = ("time", "pressure_kPa", "volume_mL")
+SCAR_COLUMNS = ("segment", "scar_fraction")
 
 
 @dataclass
@@ -198,6 +202,43 @@ def read_pressure_volume(path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return np.asarray(times)[order], np.asarray(p)[order], np.asarray(v)[order]
 
 
+def read_scar_fractions(path) -> dict[int, float]:
+    """{segment: fraction of scar in [0, 1]} from a ``segment,scar_fraction`` CSV (segments not listed: 0).
+
+    The per-segment scar burden of late-gadolinium-enhancement MRI (thesis Fig. 4.2); a percentage column
+    must be divided by 100 first.
+    """
+    name, rows = _read_rows(path, SCAR_COLUMNS)
+    out: dict[int, float] = {}
+    for r, row in rows:
+        seg_text = row["segment"]
+        try:
+            seg = int(float(seg_text))
+            if float(seg_text) != seg:
+                raise ValueError
+        except ValueError:
+            raise InputError(f"row {r}: segment {seg_text!r} is not an integer", source=name, field="segment",
+                             fix="use AHA segment numbers 1-17") from None
+        if not 1 <= seg <= N_SEGMENTS:
+            raise InputError(f"row {r}: segment {seg} outside 1-17", source=name, field="segment",
+                             fix="use AHA segment numbers 1-17")
+        if seg in out:
+            raise InputError(f"row {r}: segment {seg} given twice", source=name, field="segment",
+                             fix="one row per segment")
+        v = _number(name, r, "scar_fraction", row["scar_fraction"])
+        if not 0.0 <= v <= 1.0:
+            raise InputError(f"row {r}: scar fraction {v:g} outside [0, 1]", source=name, field="scar_fraction",
+                             fix="give the fraction of the segment volume that is scar (a percentage / 100)")
+        out[seg] = v
+    return out
+
+
+def write_scar_fractions(path, fractions: dict[int, float]) -> None:
+    """Write a ``segment,scar_fraction`` CSV (atomically) for segments 1-17."""
+    rows = ["segment,scar_fraction"] + [f"{s},{float(fractions.get(s, 0.0))!r}" for s in range(1, N_SEGMENTS + 1)]
+    atomic_write_text(path, "\n".join(rows) + "\n")
+
+
 def load_measurements(strains_path, volumes_path) -> LVMeasurements:
     """Join the strain and pressure/volume files over the time points of the pressure file."""
     ts, eps = read_strains(strains_path)
@@ -212,5 +253,5 @@ def load_measurements(strains_path, volumes_path) -> LVMeasurements:
     return LVMeasurements(tv, p, v, strains, source=f"{strains_path} + {volumes_path}")
 
 
-__all__ = ["LVMeasurements", "read_strains", "read_pressure_volume", "load_measurements", "DIRECTIONS",
-           "N_SEGMENTS", "STRAIN_COLUMNS", "VOLUME_COLUMNS"]
+__all__ = ["LVMeasurements", "read_strains", "read_pressure_volume", "load_measurements", "read_scar_fractions",
+           "write_scar_fractions", "DIRECTIONS", "N_SEGMENTS", "STRAIN_COLUMNS", "VOLUME_COLUMNS", "SCAR_COLUMNS"]

@@ -35,8 +35,8 @@ PAPER2_MATERIAL = {"a": 1.291, "b": 5.0, "a_f": 2.582, "b_f": 5.0}
 
 @dataclass
 class LVGeometry:
-    """Mesh (base plane at z = 0), vertex fibres (nv, 3, 3) rows (f, s, n), cell AHA segments (nc,) and
-    vertex directions (nv, 3, 3) rows (c, r, l)."""
+    """Mesh (base plane at z = 0), fibres rows (f, s, n) per vertex (nv, 3, 3) -- or per cell (nc, 3, 3) or
+    quadrature point (nc, nq, 3, 3) -- cell AHA segments (nc,) and vertex directions (nv, 3, 3) rows (c, r, l)."""
 
     mesh: TetMesh
     fibres: np.ndarray
@@ -49,15 +49,61 @@ class LVGeometry:
         return self.mesh.n_vertices
 
 
+#: how :func:`load_geometry` gets the fibres
+FIBRE_SOURCES = ("rule", "file", "auto")
+
+
+def _file_fibres(path, n_vertices: int, n_cells: int, R: np.ndarray) -> np.ndarray | None:
+    """(n, 3, 3) rows (f, s, n) from a mesh file's ``fibre``/``sheet`` arrays (cells first), rotated by R."""
+    from ...errors import MeshError
+    from ...mesh.io import read_mesh_arrays
+
+    arrays = read_mesh_arrays(path)
+    for where, n in (("cell", n_cells), ("point", n_vertices)):
+        got = arrays[where]
+        if "fibre" in got and "sheet" in got:
+            f, s = (np.asarray(got[k], float).reshape(-1, 3) for k in ("fibre", "sheet"))
+            if f.shape[0] != n or s.shape[0] != n:
+                raise MeshError(f"{where} arrays 'fibre'/'sheet' have {f.shape[0]} rows for {n} {where}s",
+                                source=str(path), fix="give one fibre and sheet vector per cell or per vertex")
+            if not (np.all(np.isfinite(f)) and np.all(np.isfinite(s))) or \
+                    np.any(np.linalg.norm(f, axis=1) == 0) or np.any(np.linalg.norm(s, axis=1) == 0):
+                raise MeshError(f"{where} arrays 'fibre'/'sheet' contain NaN or zero vectors", source=str(path),
+                                fix="give unit fibre and sheet directions")
+            f, s = f @ R.T, s @ R.T
+            f /= np.linalg.norm(f, axis=1)[:, None]
+            s -= np.einsum("ij,ij->i", s, f)[:, None] * f
+            s /= np.linalg.norm(s, axis=1)[:, None]
+            return np.stack([f, s, np.cross(f, s)], axis=1)
+    return None
+
+
 def load_geometry(mesh_file=None, *, markers: Mapping[str, int] | None = None, geometry: str = "human",
                   size: str | None = "small", resolution: tuple[int, int, int] | None = None,
-                  alpha_endo: float = 60.0, alpha_epi: float = -60.0) -> LVGeometry:
+                  alpha_endo: float = 60.0, alpha_epi: float = -60.0, fibres: str = "rule") -> LVGeometry:
     """The LV geometry: ``mesh_file`` (with facet markers, or ``markers`` = {"endo": tag, ...}) or a generated
-    ellipsoid (``geometry``, ``size`` preset or explicit ``resolution`` = (n_long, n_circ, n_trans))."""
+    ellipsoid (``geometry``, ``size`` preset or explicit ``resolution`` = (n_long, n_circ, n_trans)).
+
+    ``fibres``: ``rule`` -- rule-based from the helix angles; ``file`` -- the mesh file's ``fibre`` and
+    ``sheet`` arrays (per cell, or per vertex; rotated with the mesh when it is aligned to its base); ``auto``
+    -- the file's when present, else rule-based.  ``info["fibres"]`` says which was used.
+    """
+    if fibres not in FIBRE_SOURCES:
+        from ...errors import InputError
+
+        raise InputError(f"unknown fibre source '{fibres}'", field="fibres", fix=f"use {', '.join(FIBRE_SOURCES)}")
+    fib = None
     if mesh_file:
         mesh = read_mesh(mesh_file, markers, required=("endo", "epi", "base"))
-        mesh = align_to_base(mesh)[0]
+        mesh, R, _ = align_to_base(mesh)
         info = {"source": str(mesh_file)}
+        if fibres != "rule":
+            fib = _file_fibres(mesh_file, mesh.n_vertices, mesh.n_cells, R)
+            if fib is None and fibres == "file":
+                from ...errors import MeshError
+
+                raise MeshError("no 'fibre' and 'sheet' arrays in the mesh file", source=str(mesh_file),
+                                fix="store them as cell or point data, or use rule-based fibres")
     else:
         n_long, n_circ, n_trans = resolution or (None, None, None)
         lv = prolate_ellipsoid(geometry, size, n_long=n_long, n_circ=n_circ, n_trans=n_trans)
@@ -65,7 +111,9 @@ def load_geometry(mesh_file=None, *, markers: Mapping[str, int] | None = None, g
         if abs(lv.geometry.base_z) > 0:
             mesh = align_to_base(mesh)[0]
         info = {"source": mesh.source, "geometry": lv.geometry.as_dict()}
-    fib = rule_based_fibres(mesh, alpha_endo, alpha_epi)
+    info["fibres"] = "file" if fib is not None else "rule"
+    if fib is None:
+        fib = rule_based_fibres(mesh, alpha_endo, alpha_epi)
     seg = aha_segments(mesh)
     crl = local_directions(mesh)
     info.update({"n_vertices": mesh.n_vertices, "n_cells": mesh.n_cells, "wall_volume_mL": mesh.volume() / 1e3,
@@ -98,4 +146,4 @@ def segment_strains(pb: MechanicsProblem, geom: LVGeometry, *, kind: str = "grad
     return RegionalStrain(pb, geom.segments, geom.directions, kind=kind, segment_ids=segment_ids, F0=F0)
 
 
-__all__ = ["LVGeometry", "load_geometry", "lv_mechanics", "cavity_volume", "segment_strains", "PAPER2_MATERIAL"]
+__all__ = ["LVGeometry", "load_geometry", "FIBRE_SOURCES", "lv_mechanics", "cavity_volume", "segment_strains", "PAPER2_MATERIAL"]
