@@ -537,10 +537,8 @@ class StiffnessSettings:
                 "hessian": self.hessian, "scaling": self.scaling, "options": self.options}
 
 
-#: IPOPT options of the stiffness fits.  One iteration at the acceptable level ends a fit: near a
-#: noise-free optimum the gradient stalls at the forward solver's round-off, where further iterations are
-#: line-search failures, not progress.
-IPOPT_OPTIONS = {"max_iter": 300, "acceptable_tol": 1e-6, "acceptable_iter": 1}
+#: IPOPT options of the stiffness fits (besides the driver's defaults and :func:`objective_scale`)
+IPOPT_OPTIONS = {"max_iter": 300}
 
 
 def objective_scale(problem: "StiffnessProblem") -> float:
@@ -567,9 +565,11 @@ def fit_stiffness(misfit: StiffnessMisfit, start: Mapping[str, float | np.ndarra
     else:
         m0 = p.controls.clip(np.asarray(start, float))
     misfit.eager_gauss_newton = method == "ipopt" and hessian == "gauss-newton"
-    opts = {**IPOPT_OPTIONS, "obj_scaling_factor": objective_scale(p), **dict(options or {})}
+    options = dict(options or {})
     if method == "slsqp":
-        opts = {k: v for k, v in opts.items() if k in ("maxiter", "ftol", "disp")} or {"maxiter": 300}
+        opts = {"maxiter": int(options.pop("max_iter", IPOPT_OPTIONS["max_iter"])), **options}
+    else:
+        opts = {**IPOPT_OPTIONS, "obj_scaling_factor": objective_scale(p), **options}
     try:
         res = minimize(misfit, m0, method=method, hessian=hessian, scaling=scaling, options=opts)
     finally:

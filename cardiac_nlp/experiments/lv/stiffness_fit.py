@@ -105,7 +105,8 @@ def run_start(unit: StartUnit) -> dict:
         log.warning("start %s failed: %s", unit.start, exc)
         return {"start": dict(unit.start), "failed": str(exc), "rows": [], "wall_s": time.perf_counter() - t0}
     return {"start": dict(unit.start), "failed": None, "rows": res.rows, "controls": res.controls,
-            "points": res.geometry.mesh.points, "fit": res.fit, "converged": res.converged,
+            "points": res.geometry.mesh.points, "fit": res.fit,
+            "converged": bool(res.converged and res.rows[-1]["fit_success"]),
             "wall_s": time.perf_counter() - t0}
 
 
@@ -294,6 +295,7 @@ def run_stiffness_fit(image: LVGeometry, series: StrainSeries, settings: Stiffne
         "converged_starts": int(sum(1 for r in ok if r.get("converged"))),
         "fit": {k: best["fit"].get(k) for k in ("optimizer", "status", "message", "success", "iterations",
                                                  "evaluations", "gradient_evaluations", "counts")},
+        "settings": settings.as_dict(), "unloading_options": unloading.as_dict() if unloading else None,
     }
     if curve is not None:
         summary["l_curve"] = curve.as_dict()
