@@ -10,7 +10,10 @@ On the synthetic LV of thesis §4.3.1 (``--size small``: 687 vertices, 4 x 687 =
   cost n_controls x forward;
 * Gauss-Newton: the extra cost of the Gauss-Newton matrix (<= 48 right-hand sides per time point);
 * Algorithm 2: the wall time of one full run of the homogeneous synthetic test (a, a_f constants, from
-  ``--start``, stopping at a re-inflation distance of 5e-4 mm), with its iterations, D_max and errors.
+  ``--start``, stopping at a re-inflation distance of 5e-4 mm), with its iterations, D_max and errors;
+* ``--compare-optimizers``: the four-field fit of the scar case (segments 4, 5, 10, 11; noise-free, the
+  reference known, lam = ``--lam``) with IPOPT Gauss-Newton and with IPOPT L-BFGS from the same start:
+  iterations, evaluations, wall time, I*, and the largest segmental errors of a and a_f.
 
 Prints the machine load (``uptime``) next to the timings; every ratio comes from this one run.
 
@@ -40,6 +43,8 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--start", default="a=5,af=0.5", help="start of the Algorithm 2 run")
     ap.add_argument("--skip-algorithm-2", action="store_true")
+    ap.add_argument("--compare-optimizers", action="store_true")
+    ap.add_argument("--lam", type=float, default=1e-5, help="smoothing weight of the optimiser comparison")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -99,6 +104,9 @@ def main() -> None:
                     "algorithm_2_eps_af": last["eps_af"],
                     "algorithm_2_optimizer_iterations": int(sum(r["optimizer_iterations"] for r in res.rows)),
                     "load_end": load()})
+    if args.compare_optimizers:
+        out["optimizers"] = compare_optimizers(args.size, args.lam)
+        out["load_after_optimizers"] = load()
     if args.json:
         print(json.dumps(out, indent=2))
         return
@@ -118,6 +126,38 @@ def main() -> None:
               f"{out['algorithm_2_D_max_mm']:.2e} mm, eps_a = {out['algorithm_2_eps_a']:.2e}, "
               f"eps_af = {out['algorithm_2_eps_af']:.2e} kPa")
         print(f"load at the end: {out['load_end']}")
+    for row in out.get("optimizers", []):
+        print(f"scar case, {row['hessian']}: {row['iterations']} iterations, {row['evaluations']} evaluations, "
+              f"{row['wall_s']:.0f} s, I* = {row['I']:.3e}, max segmental error a {row['max_rel_a']:.3f}, "
+              f"a_f {row['max_rel_af']:.3f} ({row['message'][:40]})")
+    if "optimizers" in out:
+        print(f"load after the optimiser comparison: {out['load_after_optimizers']}")
+
+
+def compare_optimizers(size: str, lam: float) -> list[dict]:
+    from cardiac_nlp.experiments.lv.model import PAPER2_MATERIAL
+    from cardiac_nlp.experiments.lv.stiffness import StiffnessMisfit, StiffnessSettings, StrainSeries, fit_stiffness
+    from cardiac_nlp.experiments.lv.stiffness_fit import truth_errors
+    from cardiac_nlp.experiments.lv.stiffness_synthetic import make_stiffness_case
+
+    case = make_stiffness_case(size=size, scar=(4, 5, 10, 11))
+    series = StrainSeries.from_measurements(case.measurements)
+    rows = []
+    for hessian in ("gauss-newton", "limited-memory"):
+        settings = StiffnessSettings(values=dict(PAPER2_MATERIAL), lam=lam, hessian=hessian,
+                                     options={"max_iter": 500})
+        problem = settings.problem(case.image, series)
+        misfit = StiffnessMisfit(problem)
+        t = time.perf_counter()
+        fit = fit_stiffness(misfit, None, **settings.optimiser())
+        err = truth_errors(case.image, problem.material(fit.x), case.truth, scar=case.scar_fractions)
+        rows.append({"hessian": hessian, "iterations": fit.iterations, "evaluations": fit.evaluations,
+                     "wall_s": time.perf_counter() - t, "I": fit.objective, "message": fit.message,
+                     "max_rel_a": err["segment_errors"]["a"]["max_abs_relative_error"],
+                     "max_rel_af": err["segment_errors"]["a_f"]["max_abs_relative_error"],
+                     "newton_iterations": misfit.stats["newton_iterations"],
+                     "adjoint_solves": misfit.stats["adjoint_solves"]})
+    return rows
 
 
 if __name__ == "__main__":

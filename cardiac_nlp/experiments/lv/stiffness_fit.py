@@ -88,6 +88,7 @@ class StartUnit:
     truth: Truth | None = None
     checkpoint: tuple | None = None  # (folder, config) of the run's checkpoint store
     prefix: str = ""
+    warm: np.ndarray | None = None  # controls to start from instead of ``start`` (the L-corner's fit)
 
 
 def run_start(unit: StartUnit) -> dict:
@@ -95,11 +96,12 @@ def run_start(unit: StartUnit) -> dict:
     summary with the final reference vertices."""
     t0 = time.perf_counter()
     ckpt = Checkpoint(*unit.checkpoint) if unit.checkpoint is not None else None
+    start = unit.start if unit.warm is None else unit.warm
     try:
         if unit.unloading is None:
-            res = fit_reference(unit.image, unit.series, unit.settings, unit.start, truth=unit.truth)
+            res = fit_reference(unit.image, unit.series, unit.settings, start, truth=unit.truth)
         else:
-            res = unload(unit.image, unit.series, unit.settings, unit.start, options=unit.unloading,
+            res = unload(unit.image, unit.series, unit.settings, start, options=unit.unloading,
                          checkpoint=ckpt, prefix=unit.prefix, truth=unit.truth)
     except (ConvergenceError, SolverError) as exc:
         log.warning("start %s failed: %s", unit.start, exc)
@@ -129,8 +131,10 @@ def run_lambda(unit: LambdaUnit) -> dict:
 
 
 def select_lambda(image: LVGeometry, series: StrainSeries, settings: StiffnessSettings, start: dict,
-                  lams: Sequence[float] = DEFAULT_LAM_GRID, *, refine: bool = True, **map_options) -> LCurve:
-    """The L-corner lam of fits on the image mesh (see :mod:`~cardiac_nlp.experiments.lv.lcurve`)."""
+                  lams: Sequence[float] = DEFAULT_LAM_GRID, *, refine: bool = True,
+                  **map_options) -> tuple[LCurve, np.ndarray]:
+    """The L-corner lam of fits on the image mesh (see :mod:`~cardiac_nlp.experiments.lv.lcurve`) and the
+    controls of the fit at that lam."""
     def fits(values):
         units = [LambdaUnit(image, series, settings.with_lam(v), start) for v in values]
         return map_units(run_lambda, units, ids=[f"lcurve-{v:.6e}" for v in values], desc="L-curve fits",
@@ -145,7 +149,8 @@ def select_lambda(image: LVGeometry, series: StrainSeries, settings: StiffnessSe
             curve = l_corner([d["lam"] for d in done], [d["I_data"] for d in done],
                              [d["I_smooth"] for d in done])
     log.info("L-curve: lam = %g (%s, %d fits)", curve.lam, curve.method, len(done))
-    return curve
+    at = min(done, key=lambda d: abs(np.log(d["lam"] / curve.lam)))
+    return curve, np.asarray(at["controls"], float)
 
 
 # ------------------------------------------------------------------------------------------------ post
@@ -243,12 +248,14 @@ def run_stiffness_fit(image: LVGeometry, series: StrainSeries, settings: Stiffne
         if settings.homogeneous:
             lam = 0.0
         else:
-            curve = select_lambda(image, series, settings, starts[0], lam_grid, **map_opts)
+            curve, corner_controls = select_lambda(image, series, settings, starts[0], lam_grid, **map_opts)
             lam = curve.lam
     settings = settings.with_lam(lam)
     ck = (str(checkpoint.folder), checkpoint.config) if checkpoint is not None else None
     units = [StartUnit(image, series, settings, dict(s), unloading, truth, ck, f"start-{i:02d}-")
              for i, s in enumerate(starts)]
+    if curve is not None:  # the corner's fit is the first fit of start 0: continue from it
+        units[0].warm = corner_controls
     results = map_units(run_start, units, ids=[f"start-{i:02d}" for i in range(len(units))], desc="starts",
                         **map_opts)
     ok = [r for r in results if not r["failed"]]

@@ -173,7 +173,7 @@ class UnloadingResult:
     fit: dict  # FitResult.to_dict() of the final fit
     converged: bool
     wall_s: float
-    misfit: StiffnessMisfit | None = field(default=None, repr=False)
+    misfit: StiffnessMisfit | None = field(default=None, repr=False)  # None when loaded from a checkpoint
 
     @property
     def iterations(self) -> int:
@@ -258,7 +258,7 @@ def fit_reference(image: LVGeometry, series: StrainSeries, settings: StiffnessSe
 def unload(image: LVGeometry, series: StrainSeries, settings: StiffnessSettings, start: Mapping | None = None, *,
            options: UnloadingOptions | None = None, checkpoint: Checkpoint | None = None, prefix: str = "",
            truth: Truth | None = None) -> UnloadingResult:
-    """Algorithm 2 from ``start`` (parameter values by name; default ``settings.values``)."""
+    """Algorithm 2 from ``start`` (parameter values by name, or a control vector; default ``settings.values``)."""
     options = options or UnloadingOptions()
     t0 = time.perf_counter()
     points = image.mesh.points.copy()
@@ -289,10 +289,6 @@ def unload(image: LVGeometry, series: StrainSeries, settings: StiffnessSettings,
     if not rec["converged"]:
         log.warning("Algorithm 2 stopped after %d iterations without meeting its tolerance", len(rows))
     final = reference_geometry(image, points, fibres)
-    if misfit is None:  # the final iteration came from the checkpoint: rebuild its states
-        problem = settings.problem(final, series)
-        misfit = StiffnessMisfit(problem)
-        misfit.solve_states(np.asarray(rec["controls"], float))
     return UnloadingResult(rows, final, np.asarray(rec["controls"], float), rec["fit"], bool(rec["converged"]),
                            time.perf_counter() - t0, misfit)
 
