@@ -86,7 +86,7 @@ def test_taylor_test_of_the_gradient_wrt_all_four_fields(case):
 
 
 def test_adjoint_and_forward_sensitivities_agree(case):
-    problem = _four_field_problem(case)
+    problem = _four_field_problem(case, fit=("a", "b_f"))  # two fields: 172 forward right-hand sides
     m = problem.initial_controls() * np.exp(0.1 * np.random.default_rng(1).standard_normal(problem.controls.n))
     evs = {}
     for mode in ("adjoint", "forward"):

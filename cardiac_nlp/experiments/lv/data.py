@@ -145,23 +145,27 @@ def _number(name: str, row: int, column: str, text: str, *, allow_empty: bool = 
     return v
 
 
+def _segment(name: str, row: int, text: str) -> int:
+    try:
+        seg = int(float(text))
+        if float(text) != seg:
+            raise ValueError
+    except ValueError:
+        raise InputError(f"row {row}: segment {text!r} is not an integer", source=name, field="segment",
+                         fix="use AHA segment numbers 1-17") from None
+    if not 1 <= seg <= N_SEGMENTS:
+        raise InputError(f"row {row}: segment {seg} outside 1-17", source=name, field="segment",
+                         fix="use AHA segment numbers 1-17")
+    return seg
+
+
 def read_strains(path) -> tuple[np.ndarray, np.ndarray]:
     """(times (n_t,), strains (n_t, 17, 3)) from a ``time,segment,direction,strain`` CSV."""
     name, rows = _read_rows(path, STRAIN_COLUMNS)
     parsed = []
     for r, row in rows:
         t = _number(name, r, "time", row["time"])
-        seg_text = row["segment"]
-        try:
-            seg = int(float(seg_text))
-            if float(seg_text) != seg:
-                raise ValueError
-        except ValueError:
-            raise InputError(f"row {r}: segment {seg_text!r} is not an integer", source=name, field="segment",
-                             fix="use AHA segment numbers 1-17") from None
-        if not 1 <= seg <= N_SEGMENTS:
-            raise InputError(f"row {r}: segment {seg} outside 1-17", source=name, field="segment",
-                             fix="use AHA segment numbers 1-17")
+        seg = _segment(name, r, row["segment"])
         d = DIRECTION_ALIASES.get(row["direction"].lower())
         if d is None:
             raise InputError(f"row {r}: unknown direction {row['direction']!r}", source=name, field="direction",
@@ -211,17 +215,7 @@ def read_scar_fractions(path) -> dict[int, float]:
     name, rows = _read_rows(path, SCAR_COLUMNS)
     out: dict[int, float] = {}
     for r, row in rows:
-        seg_text = row["segment"]
-        try:
-            seg = int(float(seg_text))
-            if float(seg_text) != seg:
-                raise ValueError
-        except ValueError:
-            raise InputError(f"row {r}: segment {seg_text!r} is not an integer", source=name, field="segment",
-                             fix="use AHA segment numbers 1-17") from None
-        if not 1 <= seg <= N_SEGMENTS:
-            raise InputError(f"row {r}: segment {seg} outside 1-17", source=name, field="segment",
-                             fix="use AHA segment numbers 1-17")
+        seg = _segment(name, r, row["segment"])
         if seg in out:
             raise InputError(f"row {r}: segment {seg} given twice", source=name, field="segment",
                              fix="one row per segment")

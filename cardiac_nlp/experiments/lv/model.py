@@ -3,8 +3,8 @@
 :func:`load_geometry` gives an :class:`LVGeometry` -- a generated truncated prolate ellipsoid (presets
 ``small`` ~700, ``medium`` ~2,700, ``large`` ~10,000 vertices; ``human`` or ``land2015``) or the user's own
 tetrahedral mesh with ``endo``/``epi``/``base`` facet markers, aligned with its base plane at z = 0 -- with
-rule-based fibres (helix angle ``alpha_endo`` -> ``alpha_epi``), AHA-17 cell segments and vertex (c, r, l)
-directions.
+rule-based fibres (helix angle ``alpha_endo`` -> ``alpha_epi``) or the mesh file's own fibre arrays
+(``fibres="file"``/``"auto"``), AHA-17 cell segments and vertex (c, r, l) directions.
 
 :func:`lv_mechanics` builds the :class:`~cardiac_nlp.mechanics.problem.MechanicsProblem` of thesis eq. 3.3 /
 4.4 on it: an isochoric law (default the reduced HO law ``ho-ti``, eq. 3.4), optionally with active strain

@@ -324,7 +324,7 @@ class StiffnessMisfit(ReducedFunctional):
 
     ``stats`` counts newton_iterations, forward_solves (time-point solves), adjoint_solves (right-hand sides
     of the adjoint or sensitivity solves) and failures.  ``states`` are the equilibria of the last
-    successful evaluation (one per time point), ``eager_gauss_newton`` computes the Gauss-Newton matrix with
+    successful evaluation (one per time point, at controls ``states_at``), ``eager_gauss_newton`` computes the Gauss-Newton matrix with
     every evaluation (set by :func:`fit_stiffness` for ``hessian="gauss-newton"``: the factorisations are
     fresh right after each solve).
     """
@@ -340,6 +340,7 @@ class StiffnessMisfit(ReducedFunctional):
         self._w: list[np.ndarray | None] = [None] * n_t
         self._inp: list[dict | None] = [None] * n_t
         self.states: list[np.ndarray] | None = None
+        self.states_at: np.ndarray | None = None  # the controls of ``states``
         self.eager_gauss_newton = False
         if sensitivities is None:
             sensitivities = "forward" if problem.controls.n <= FORWARD_SENSITIVITY_MAX_CONTROLS else "adjoint"
@@ -447,6 +448,7 @@ class StiffnessMisfit(ReducedFunctional):
             raise
         self._w, self._inp = new_w, new_inp
         self.states = [w.copy() for w in new_w]
+        self.states_at = np.array(m, float)
         grad = gn = None
         if derivatives and d.jac_rows:
             grad = np.zeros(n_c)
@@ -575,9 +577,8 @@ def fit_stiffness(misfit: StiffnessMisfit, start: Mapping[str, float | np.ndarra
     finally:
         misfit.eager_gauss_newton = False
     m = res.x
-    if misfit.states is None or not np.array_equal(m, getattr(misfit, "_last_m", None)):
-        misfit.solve_states(m)
-    misfit._last_m = m
+    if misfit.states_at is None or not np.array_equal(m, misfit.states_at):
+        misfit.solve_states(m)  # the optimiser's last evaluation may have been a trial point
     return res
 
 

@@ -138,7 +138,7 @@ def make_stiffness_case(*, mesh_file=None, markers=None, geometry: str = "human"
     truth_geom = LVGeometry(g0.mesh, fib_true, g0.segments, g0.directions, dict(g0.info))
     pb = lv_mechanics(truth_geom, mat, spring=spring)
     cs = ContinuationSolver(pb, max_increment={"pressure:endo": 0.1},
-                            newton=NewtonOptions(atol=1e-11, rtol=1e-13))
+                            newton=NewtonOptions(atol=1e-10, rtol=1e-12))
     states, w = [], pb.zero_state()
     start = pb.with_inputs({"pressure:endo": [0.0]})
     for p in pressures:
