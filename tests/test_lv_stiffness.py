@@ -286,3 +286,22 @@ def test_a_shrunk_update_is_logged_and_recorded(case, caplog):
     res = unload(case.image, series, settings, {"a": 1.5}, options=options)
     assert res.rows[0]["theta"] < 1.0 and res.rows[0]["bad_cells_full_update"] > 0
     assert any("shrunk to theta" in r.getMessage() and "iteration 0" in r.getMessage() for r in caplog.records)
+
+
+@pytest.mark.slow
+def test_heterogeneous_recovery_of_segmental_averages():
+    """A scar in segments 4, 5, 10, 11 (a, a_f x3, b, b_f x2), noise-free strains at 0-2 kPa, the reference
+    known: fitting all four P1 fields (lam = 1e-5) recovers the segmental averages of a and a_f to 10 %."""
+    from cardiac_nlp.experiments.lv.model import PAPER2_MATERIAL
+    from cardiac_nlp.experiments.lv.stiffness import fit_stiffness
+    from cardiac_nlp.experiments.lv.stiffness_fit import truth_errors
+
+    case = make_stiffness_case(resolution=COARSE, scar=(4, 5, 10, 11))
+    series = StrainSeries.from_measurements(case.measurements)
+    settings = StiffnessSettings(values=dict(PAPER2_MATERIAL), lam=1e-5)
+    problem = settings.problem(case.image, series)
+    fit = fit_stiffness(StiffnessMisfit(problem), None, **settings.optimiser())
+    err = truth_errors(case.image, problem.material(fit.x), case.truth, scar=case.scar_fractions)["segment_errors"]
+    for n in ("a", "a_f"):
+        assert err[n]["max_abs_relative_error_scar"] < 0.10, (n, err[n]["relative_error"])
+        assert err[n]["max_abs_relative_error_healthy"] < 0.10, (n, err[n]["relative_error"])

@@ -3,7 +3,7 @@
 * ``lv synthetic --case stiffness [--scar SEGMENTS]`` -- the synthetic data of thesis §4.3.1 (a known
   zero-pressure LV with a = a_f = 1.5 kPa, b = b_f = 5, its image at 0.1 kPa and the regional strains to
   0.2 kPa) or, with ``--scar``, a heterogeneous case (a, a_f x3 and b, b_f x2 on the scar segments, six
-  pressures 0-1 kPa, image at zero pressure).  Writes ``mesh.vtu`` (the image mesh with its fibres),
+  pressures 0-2 kPa, image at zero pressure).  Writes ``mesh.vtu`` (the image mesh with its fibres),
   ``strains.csv``, ``volumes.csv``, ``scar.csv`` and ``truth/``; ``--json`` prints the keys ``mesh``,
   ``strains``, ``volumes``, ``truth``.
 * ``lv fit-stiffness --mesh MESH --strains CSV --volumes CSV`` -- the four P1 fields a, b, a_f, b_f (or
@@ -105,7 +105,7 @@ def add_synthetic_stiffness_options(p) -> None:
                    help="healthy (or homogeneous) parameters of the truth (default thesis §4.3.1)")
     g.add_argument("--pressures", metavar="P0,P1,...", default=None,
                    help="cavity pressures (kPa, increasing; the first is the image's): default 0.1,0.2 "
-                        "(homogeneous), 0,0.2,...,1.0 (scar)")
+                        "(homogeneous), 0,0.4,...,2.0 (scar)")
     g.add_argument("--spring", type=float, default=0.1, help="basal spring (kPa/mm, default 0.1 as in Paper III)")
     g.add_argument("--noise", type=float, default=0.0, help="standard deviation of Gaussian noise on the strains")
     g.add_argument("--seed", type=int, default=0, help="noise seed")

@@ -47,8 +47,10 @@ from .unloading import Truth, cell_map_gradients
 HOMOGENEOUS_TRUTH = {"a": 1.5, "b": 5.0, "a_f": 1.5, "b_f": 5.0}
 #: thesis §4.3.1 pressures: image at 0.1 kPa, strains to 0.2 kPa
 HOMOGENEOUS_PRESSURES = (0.1, 0.2)
-#: the scar case: image at zero pressure (the reference is known) and six pressures of atrial systole
-SCAR_PRESSURES = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
+#: the scar case: image at zero pressure (the reference is known) and six pressures up to 2 kPa (15 mmHg,
+#: end-diastolic): below ~1 kPa the fibre strains are too small for exp(b_f (I_4f - 1)^2) to differ from
+#: linear, and a_f and b_f trade off (measured on the coarse mesh: a_f errors 12 % to 1 kPa, 8 % to 2 kPa)
+SCAR_PRESSURES = (0.0, 0.4, 0.8, 1.2, 1.6, 2.0)
 DEFAULT_SCAR_FACTORS = {"a": 3.0, "a_f": 3.0, "b": 2.0, "b_f": 2.0}
 #: Paper III fibres (thesis §4.2.2)
 ALPHA_ENDO, ALPHA_EPI = 40.0, -50.0
@@ -102,7 +104,7 @@ def make_stiffness_case(*, mesh_file=None, markers=None, geometry: str = "human"
                         alpha_endo: float = ALPHA_ENDO, alpha_epi: float = ALPHA_EPI, noise: float = 0.0,
                         seed: int = 0) -> StiffnessCase:
     """The synthetic case (see the module docstring).  ``pressures`` (kPa, increasing; the first is the image
-    pressure) default to (0.1, 0.2) without a scar and to (0, 0.2, ..., 1.0) with one; ``noise`` adds
+    pressure) default to (0.1, 0.2) without a scar and to (0, 0.4, ..., 2.0) with one; ``noise`` adds
     Gaussian noise of that standard deviation to the strains."""
     base = dict(HOMOGENEOUS_TRUTH)
     for k, v in (material or {}).items():
