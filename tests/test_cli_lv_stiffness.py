@@ -56,10 +56,11 @@ def test_fit_stiffness_on_the_image_mesh_writes_the_report(synthetic, capsys):
     # without unloading the image mesh is not the stress-free reference: the estimate is biased
     assert res["D_max_mm"] == pytest.approx(json.loads((syn / "summary.json").read_text())
                                             ["image_to_truth_distance_mm"], rel=1e-6)
-    assert 0 < res["eps_a"] < 0.5 and "segment_errors" in res
+    assert 0 < res["eps_a"] < 0.5 and "segment_errors" in res and "table_4_1" in res
     for name in ("result.json", "stiffness.vtu", "stiffness.xdmf", "reference_mesh.vtu", "reference_mesh.xdmf",
                  "iterations.csv", "regions.csv", "starts.csv", "strain_pressure.png", "equibiaxial.png",
-                 "pv_klotz.png", "unloading.png", "bullseye_a.png", "bullseye_b_f.png", "pv_curve.csv"):
+                 "pv_klotz.png", "unloading.png", "bullseye_a.png", "bullseye_b_f.png", "pv_curve.csv",
+                 "reinflated.vtu"):
         assert (out / name).exists(), name
 
 

@@ -252,6 +252,10 @@ def fit_stiffness_handler(args, ctx) -> dict:
         write_mesh(out / "reference_mesh.vtu", geom.mesh, cell_data={"fibre": fib_cells[:, 0],
                                                                       "sheet": fib_cells[:, 1]})
         write_mesh(out / "reference_mesh.xdmf", geom.mesh)
+        # the reference inflated to the image pressure, with its distance to the image mesh (Fig. 4.8)
+        u0 = run.curves["u_image"]
+        gap = np.linalg.norm(geom.mesh.points + u0 - image.mesh.points, axis=1)
+        write_fields(out / "reinflated.vtu", geom.mesh.moved(u0), {"distance_to_image_mm": gap, **fields})
         write_csv(out / "iterations.csv", s["iterations"])
         write_csv(out / "regions.csv", run.regions)
         keys = sorted({k for r in run.starts for k in r if k != "start"})
@@ -274,7 +278,8 @@ def fit_stiffness_handler(args, ctx) -> dict:
         atomic_write_json(out / "result.json", jsonable(s))
     keep = ("n_controls", "fitted", "homogeneous", "lam", "unload", "n_starts", "converged_starts", "I_star",
             "I_data", "I_smooth", "reference_volume_mL", "mean_parameters", "iterations", "regions", "D_max_mm",
-            "eps_a", "eps_af", "segment_errors", "starts_summary", "starts", "l_curve", "klotz", "wall_s")
+            "eps_a", "eps_af", "segment_errors", "starts_summary", "table_4_1", "starts", "l_curve", "klotz",
+            "wall_s")
     return {**{k: s[k] for k in keep if k in s}, "out": str(args.out)}
 
 

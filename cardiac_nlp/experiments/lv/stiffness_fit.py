@@ -184,7 +184,8 @@ def model_curves(misfit: StiffnessMisfit, controls: np.ndarray, n: int = 12) -> 
     k0 = int(np.argmin(np.abs(path - p.series.pressures[0])))
     after = path >= p.series.pressures[0] - 1e-12
     strains = np.array([p.strain.values(ws[k0], ws[k]) - 1.0 for k in np.flatnonzero(after)])
-    return {"path_kPa": path, "path_volume_mL": volumes, "strain_path_kPa": path[after],
+    u_image = pb.space.vertex_displacement(states[0])
+    return {"path_kPa": path, "path_volume_mL": volumes, "strain_path_kPa": path[after], "u_image": u_image,
             "strain_path": strains.reshape(len(strains), len(p.series.segment_ids), 3),
             "measured_model_strains": p.model_strains(states), "measured_model_volume_mL": p.volumes_mL(states),
             "reference_volume_mL": p.reference_volume_mL()}
@@ -214,6 +215,20 @@ def truth_errors(geom: LVGeometry, material: Mapping[str, np.ndarray], truth: Tr
             if np.any(~sc):
                 errors[n]["max_abs_relative_error_healthy"] = float(np.max(np.abs(rel[~sc])))
     out["segment_errors"] = errors
+    return out
+
+
+def table_4_1(rows: Sequence[Mapping]) -> dict:
+    """Mean and standard deviation over starts of D_max, I_data, eps_a, eps_af before and after (Table 4.1)."""
+    out = {}
+    for stage, prefix in (("initial", "initial_"), ("optimized", "")):
+        block = {}
+        for k in ("D_max_mm", "I_data", "eps_a", "eps_af"):
+            vals = [r.get(f"{prefix}{k}") for r in rows]
+            vals = np.array([v for v in vals if v is not None], float)
+            if vals.size:
+                block[k] = {"mean": float(vals.mean()), "std": float(vals.std())}
+        out[stage] = block
     return out
 
 
@@ -318,10 +333,11 @@ def run_stiffness_fit(image: LVGeometry, series: StrainSeries, settings: Stiffne
                 "n": len(start_rows), "converged": int(sum(1 for s in ok_rows if s["converged"])),
                 **{f"max_{k}": float(max(s[k] for s in ok_rows)) for k in ("D_max_mm", "eps_a", "eps_af")
                    if all(k in s for s in ok_rows)}}
+            summary["table_4_1"] = table_4_1(ok_rows)
     summary["wall_s"] = time.perf_counter() - t0
     return StiffnessRunResult(summary, best, geom, material, curves, curve, start_rows, eq, regions)
 
 
-__all__ = ["run_stiffness_fit", "run_start", "run_lambda", "select_lambda", "model_curves", "truth_errors",
+__all__ = ["run_stiffness_fit", "table_4_1", "run_start", "run_lambda", "select_lambda", "model_curves", "truth_errors",
            "parse_assignments", "start_grid", "StartUnit", "LambdaUnit", "StiffnessRunResult", "THESIS_STARTS",
            "DEFAULT_LAM_GRID"]
