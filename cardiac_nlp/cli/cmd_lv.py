@@ -30,16 +30,9 @@ def _add_mesh_options(p) -> None:
 
 
 def _markers(text: str | None) -> dict | None:
-    if not text:
-        return None
-    out = {}
-    for item in text.split(","):
-        name, _, tag = item.partition("=")
-        try:
-            out[name.strip()] = int(tag)
-        except ValueError:
-            raise InputError(f"bad marker '{item}'", field="markers", fix="write e.g. endo=30,epi=40,base=10") from None
-    return out
+    from cardiac_nlp.experiments.lv.model import parse_markers
+
+    return parse_markers(text)
 
 
 def _load(args):

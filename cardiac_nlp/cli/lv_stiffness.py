@@ -88,9 +88,9 @@ def _add_geometry_options(p, *, mesh_required: bool) -> None:
 
 
 def _markers(text):
-    from cardiac_nlp.cli.cmd_lv import _markers as parse
+    from cardiac_nlp.experiments.lv.model import parse_markers
 
-    return parse(text)
+    return parse_markers(text)
 
 
 # ------------------------------------------------------------------------------------------------ synthetic

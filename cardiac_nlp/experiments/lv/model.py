@@ -49,6 +49,22 @@ class LVGeometry:
         return self.mesh.n_vertices
 
 
+def parse_markers(text: str | None) -> dict | None:
+    """``endo=30,epi=40,base=10`` -> {"endo": 30, ...} (facet tags of a mesh file without marker names)."""
+    if not text:
+        return None
+    from ...errors import InputError
+
+    out = {}
+    for item in text.split(","):
+        name, _, tag = item.partition("=")
+        try:
+            out[name.strip()] = int(tag)
+        except ValueError:
+            raise InputError(f"bad marker '{item}'", field="markers", fix="write e.g. endo=30,epi=40,base=10") from None
+    return out
+
+
 #: how :func:`load_geometry` gets the fibres
 FIBRE_SOURCES = ("rule", "file", "auto")
 
@@ -146,4 +162,4 @@ def segment_strains(pb: MechanicsProblem, geom: LVGeometry, *, kind: str = "grad
     return RegionalStrain(pb, geom.segments, geom.directions, kind=kind, segment_ids=segment_ids, F0=F0)
 
 
-__all__ = ["LVGeometry", "load_geometry", "FIBRE_SOURCES", "lv_mechanics", "cavity_volume", "segment_strains", "PAPER2_MATERIAL"]
+__all__ = ["LVGeometry", "load_geometry", "parse_markers", "FIBRE_SOURCES", "lv_mechanics", "cavity_volume", "segment_strains", "PAPER2_MATERIAL"]
