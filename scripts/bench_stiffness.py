@@ -40,6 +40,8 @@ def load() -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--size", default="small", help="mesh preset (default small, ~700 vertices)")
+    ap.add_argument("--resolution", default=None, metavar="NL,NC,NT",
+                    help="explicit ellipsoid resolution instead of --size (e.g. 4,12,1: 86 vertices)")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--start", default="a=5,af=0.5", help="start of the Algorithm 2 run")
     ap.add_argument("--skip-algorithm-2", action="store_true")
@@ -56,7 +58,9 @@ def main() -> None:
 
     out: dict = {"load_start": load()}
     t = time.perf_counter()
-    case = make_stiffness_case(size=args.size)
+    mesh_kw = {"resolution": tuple(int(v) for v in args.resolution.split(","))} if args.resolution else \
+        {"size": args.size}
+    case = make_stiffness_case(**mesh_kw)
     out["setup_s"] = time.perf_counter() - t
     series = StrainSeries.from_measurements(case.measurements)
     problem = StiffnessProblem(case.image, series, HOMOGENEOUS_TRUTH, lam=1e-4)
@@ -105,7 +109,7 @@ def main() -> None:
                     "algorithm_2_optimizer_iterations": int(sum(r["optimizer_iterations"] for r in res.rows)),
                     "load_end": load()})
     if args.compare_optimizers:
-        out["optimizers"] = compare_optimizers(args.size, args.lam)
+        out["optimizers"] = compare_optimizers(mesh_kw, args.lam)
         out["load_after_optimizers"] = load()
     if args.json:
         print(json.dumps(out, indent=2))
@@ -134,13 +138,13 @@ def main() -> None:
         print(f"load after the optimiser comparison: {out['load_after_optimizers']}")
 
 
-def compare_optimizers(size: str, lam: float) -> list[dict]:
+def compare_optimizers(mesh_kw: dict, lam: float) -> list[dict]:
     from cardiac_nlp.experiments.lv.model import PAPER2_MATERIAL
     from cardiac_nlp.experiments.lv.stiffness import StiffnessMisfit, StiffnessSettings, StrainSeries, fit_stiffness
     from cardiac_nlp.experiments.lv.stiffness_fit import truth_errors
     from cardiac_nlp.experiments.lv.stiffness_synthetic import make_stiffness_case
 
-    case = make_stiffness_case(size=size, scar=(4, 5, 10, 11))
+    case = make_stiffness_case(scar=(4, 5, 10, 11), **mesh_kw)
     series = StrainSeries.from_measurements(case.measurements)
     rows = []
     for hessian in ("gauss-newton", "limited-memory"):

@@ -97,3 +97,25 @@ def test_synthetic_bad_input_is_one_line_exit_2(tmp_path, capsys, extra, needle)
     lines = [line for line in err.splitlines() if line.strip()]
     assert len(lines) == 1 and needle in lines[0], lines
     assert not out.exists()
+
+
+@pytest.mark.slow
+def test_fit_stiffness_picks_lam_at_the_l_corner(synthetic, capsys):
+    """A scar case with one fitted field: lam from the L-curve of three fits (plus two refinements)."""
+    root, _ = synthetic
+    syn = root / "scar_lcurve"
+    assert main(["lv", "synthetic", "--case", "stiffness", "--mesh", str(root / "coarse.vtu"), "--scar", "4,5",
+                 "--pressures", "0,1,2", "--out", str(syn), "--quiet"]) == 0
+    capsys.readouterr()
+    out = root / "fit_lcurve"
+    code, stdout, err = run(["lv", "fit-stiffness", "--mesh", str(syn / "mesh.vtu"), "--strains",
+                             str(syn / "strains.csv"), "--volumes", str(syn / "volumes.csv"), "--fit", "a",
+                             "--init", "a=1.5,b=5,af=1.5,bf=5", "--lam-grid", "1e-7,1e-4,1e-1", "--scar-fractions",
+                             str(syn / "scar.csv"), "--truth", str(syn), "--out", str(out), "--json"], capsys)
+    assert code == 0, err
+    res = json.loads(stdout)
+    lc = res["l_curve"]
+    assert len(lc["points"]) == 5 and lc["lam"] == res["lam"]
+    assert lc["lam"] in [p["lam"] for p in lc["points"]]
+    for name in ("l_curve.png", "l_curve.csv", "equibiaxial_groups.png"):
+        assert (out / name).exists(), name

@@ -175,7 +175,7 @@ def fit_stiffness_handler(args, ctx) -> dict:
     from cardiac_nlp.experiments.lv.klotz import klotz_curve
     from cardiac_nlp.experiments.lv.model import load_geometry
     from cardiac_nlp.experiments.lv.model import PAPER2_MATERIAL
-    from cardiac_nlp.experiments.lv.stiffness import StiffnessSettings, StrainSeries
+    from cardiac_nlp.experiments.lv.stiffness import StiffnessSettings, StrainSeries, resolve_hessian
     from cardiac_nlp.experiments.lv.stiffness_fit import parse_assignments, run_stiffness_fit, start_grid
     from cardiac_nlp.experiments.lv.stiffness_synthetic import load_truth
     from cardiac_nlp.experiments.lv.unloading import UnloadingOptions
@@ -223,6 +223,7 @@ def fit_stiffness_handler(args, ctx) -> dict:
         if truth.points.shape != image.mesh.points.shape:
             raise InputError(f"the truth has {truth.points.shape[0]} vertices, the mesh {image.n_vertices}",
                              source=str(args.truth), field="truth", fix="pass the truth of this synthetic case")
+    resolve_hessian(args.hessian, len(fit) * (1 if args.homogeneous else image.n_vertices))
     options = {"max_iter": args.max_iter}
     settings = StiffnessSettings(values=values, fit=tuple(fit), homogeneous=args.homogeneous, spring=args.spring,
                                  method=args.optimizer, hessian=args.hessian, scaling=args.scaling,
@@ -326,8 +327,9 @@ def register_fit_stiffness(sub) -> argparse.ArgumentParser:
     f.add_argument("--lam-grid", default=None, metavar="L1,L2,...", help="lam values of the L-curve")
     f.add_argument("--spring", type=float, default=0.1, help="basal spring (kPa/mm, default 0.1)")
     f.add_argument("--optimizer", default="ipopt", choices=("ipopt", "slsqp"), help="default ipopt")
-    f.add_argument("--hessian", default="gauss-newton", choices=("gauss-newton", "limited-memory"),
-                   help="IPOPT Hessian (default gauss-newton)")
+    f.add_argument("--hessian", default="auto", choices=("auto", "gauss-newton", "limited-memory"),
+                   help="IPOPT Hessian: Gauss-Newton from the strain Jacobian, or L-BFGS; auto (default) takes "
+                        "Gauss-Newton up to 3,000 controls")
     f.add_argument("--scaling", default="log", choices=("log", "none"), help="optimiser variables (default log)")
     f.add_argument("--max-iter", type=positive_int, default=300, help="optimiser iterations per fit")
     u = p.add_argument_group("unloading (Algorithm 2)")

@@ -507,7 +507,7 @@ class StiffnessSettings:
     lower: dict = field(default_factory=dict)
     upper: dict = field(default_factory=dict)
     method: str = "ipopt"
-    hessian: str = "gauss-newton"
+    hessian: str = "auto"
     scaling: str = "log"
     options: dict = field(default_factory=dict)
 
@@ -552,20 +552,39 @@ def objective_scale(problem: "StiffnessProblem") -> float:
     return 1.0 / size if size > 0 else 1.0
 
 
+#: ``hessian="auto"`` uses the (dense) Gauss-Newton matrix up to this many controls, L-BFGS above
+AUTO_GAUSS_NEWTON_MAX_CONTROLS = 3000
+#: a dense Gauss-Newton matrix beyond this many controls would not fit in memory (8 n^2 bytes, IPOPT's copy)
+GAUSS_NEWTON_MAX_CONTROLS = 12000
+
+
+def resolve_hessian(hessian: str, n_controls: int) -> str:
+    """``auto`` -> ``gauss-newton`` for at most :data:`AUTO_GAUSS_NEWTON_MAX_CONTROLS` controls, else
+    ``limited-memory``; an explicit Gauss-Newton request beyond :data:`GAUSS_NEWTON_MAX_CONTROLS` is refused."""
+    if hessian == "auto":
+        return "gauss-newton" if n_controls <= AUTO_GAUSS_NEWTON_MAX_CONTROLS else "limited-memory"
+    if hessian == "gauss-newton" and n_controls > GAUSS_NEWTON_MAX_CONTROLS:
+        raise InputError(f"a dense Gauss-Newton matrix of {n_controls} controls needs "
+                         f"{8 * n_controls ** 2 / 1e9:.1f} GB", field="hessian",
+                         fix="use --hessian limited-memory (or auto), or a coarser mesh")
+    return hessian
+
+
 def fit_stiffness(misfit: StiffnessMisfit, start: Mapping[str, float | np.ndarray] | np.ndarray | None = None, *,
-                  method: str = "ipopt", hessian: str = "gauss-newton", scaling: str = "log",
+                  method: str = "ipopt", hessian: str = "auto", scaling: str = "log",
                   options: Mapping | None = None) -> FitResult:
     """Minimise I from ``start`` (by name, or a control vector; default the problem's values).
 
     ``report`` gets I_data, I_smooth and the parts at the optimum; ``misfit.states`` hold the equilibria
-    there.  ``hessian``: ``gauss-newton`` (default) or ``limited-memory``; ``method``: ``ipopt`` or
-    ``slsqp`` (the thesis's optimiser).
+    there.  ``hessian``: ``auto`` (default, :func:`resolve_hessian`), ``gauss-newton`` or
+    ``limited-memory``; ``method``: ``ipopt`` or ``slsqp`` (the thesis's optimiser).
     """
     p = misfit.problem
     if start is None or isinstance(start, Mapping):
         m0 = p.initial_controls(start)
     else:
         m0 = p.controls.clip(np.asarray(start, float))
+    hessian = resolve_hessian(hessian, p.controls.n)
     misfit.eager_gauss_newton = method == "ipopt" and hessian == "gauss-newton"
     options = dict(options or {})
     if method == "slsqp":
@@ -621,5 +640,5 @@ def mean_parameters(geom: LVGeometry, material: Mapping[str, np.ndarray]) -> dic
 
 
 __all__ = ["StrainSeries", "StiffnessProblem", "StiffnessSettings", "StiffnessMisfit", "fit_stiffness", "segment_averages",
-           "regional_table", "mean_parameters", "parameter_name", "PARAMETERS", "DEFAULT_LOWER", "DEFAULT_UPPER",
+           "regional_table", "mean_parameters", "parameter_name", "resolve_hessian", "PARAMETERS", "DEFAULT_LOWER", "DEFAULT_UPPER",
            "FITTED_SEGMENTS", "DEFAULT_SPRING"]
