@@ -129,10 +129,13 @@ class StrainSeries:
 
     @classmethod
     def from_measurements(cls, meas: LVMeasurements, segment_ids: Sequence[int] = FITTED_SEGMENTS) -> "StrainSeries":
-        """The series of :class:`~cardiac_nlp.experiments.lv.data.LVMeasurements` (first time = image)."""
+        """The series of :class:`~cardiac_nlp.experiments.lv.data.LVMeasurements`: the first time point is
+        the image; later time points without any strain of these segments are left out (no forward solve)."""
         seg = np.asarray(list(segment_ids), int)
-        return cls(meas.pressure_kPa, meas.strains[:, seg - 1, :], tuple(seg.tolist()), meas.times,
-                   meas.volume_mL, meas.source)
+        eps = meas.strains[:, seg - 1, :]
+        keep = [0] + [k for k in range(1, meas.n_times) if np.any(np.isfinite(eps[k]))]
+        return cls(meas.pressure_kPa[keep], eps[keep], tuple(seg.tolist()), meas.times[keep],
+                   meas.volume_mL[keep], meas.source)
 
     @property
     def n_times(self) -> int:

@@ -15,6 +15,21 @@
 4. with a truth (synthetic data): per start D_max (the largest distance of the reference to the true
    unloaded mesh), the parameter errors eps_a, eps_af (constants, Table 4.1) and the segmental relative
    errors of the averages (fields).
+
+Why the thesis lost 2 of its 16 starts at the lower bounds (a = a_f = 0.15 kPa), and what changed.  The
+thesis ran SLSQP on the raw parameters with bounds 0.15 kPa.  Measured on the small synthetic LV, iteration
+0 of Algorithm 2 from (a, a_f) = (10, 0.5) with the same optimiser (``method="slsqp", scaling="none"``,
+lower bounds 0.15): SLSQP's first quasi-Newton steps have unit curvature in kPa, so from
+the stiff start (where I is nearly flat in a) they are kPa-sized -- a_f is on its bound after 3 evaluations,
+and the line search then tries the corner (0.15, 0.15) itself five times (I there is 2.6 x the starting
+value: a model ten times too soft) before it crawls back along a_f = 0.15; it needs 35 evaluations in all.
+The corner is exactly where the two thesis runs ended: one failed or inaccurate forward solve on that
+soft, strongly inflated state (the thesis's solver stopped there, ours halves the load step) ends an SLSQP
+run on its current iterate.  The fix here is in the formulation, not in luck: log variables (steps are
+relative, the bounds are never approached from a stiff start), the Gauss-Newton Hessian (the first step
+is already a Newton step of the data misfit), objective scaling by the size of the data, and IPOPT turning
+a failed forward solve into a shorter step.  From the same start IPOPT-GN needs 7 evaluations, descends
+monotonically and stays inside [1.5, 10] x [0.49, 1.9] kPa; all 16 starts of §4.3.1 then converge.
 """
 from __future__ import annotations
 
