@@ -9,6 +9,7 @@ On the synthetic LV of thesis §4.3.1 (``--size small``: 687 vertices, 4 x 687 =
   factorisation, plus the time-0 adjoint), and the ratio gradient / forward; the estimated finite-difference
   cost n_controls x forward;
 * Gauss-Newton: the extra cost of the Gauss-Newton matrix (<= 48 right-hand sides per time point);
+* the Taylor remainder rates of that gradient in a random direction of all four fields (should be ~2);
 * Algorithm 2: the wall time of one full run of the homogeneous synthetic test (a, a_f constants, from
   ``--start``, stopping at a re-inflation distance of 5e-4 mm), with its iterations, D_max and errors;
 * ``--compare-optimizers``: the four-field fit of the scar case (segments 4, 5, 10, 11; noise-free, the
@@ -90,6 +91,10 @@ def main() -> None:
         misfit.compute(point(), gradient=True, gauss_newton=True)
         gn.append(time.perf_counter() - t - fwd[-1])
     f, g, h = float(np.median(fwd)), float(np.median(grad)), float(np.median(gn))
+    misfit.eager_gradient = True
+    taylor = misfit.taylor_test(m0 * np.exp(0.1 * rng.standard_normal(n)), m0 * rng.uniform(-0.5, 0.5, n),
+                                h0=0.1, steps=4)
+    out["taylor_rates_all_four_fields"] = taylor.rates_1
     out.update({"forward_s": f, "newton_iterations_per_forward": float(np.median(newton)),
                 "gradient_extra_s": g, "gradient_over_forward": g / f, "gauss_newton_extra_s": h,
                 "gauss_newton_over_forward": h / f, "finite_difference_estimate_s": n * f,
@@ -123,6 +128,7 @@ def main() -> None:
     print(f"one-sided finite differences would take {n} x forward = {n * f:.0f} s "
           f"({n * f / max(g, 1e-12):.0f} x the adjoint)")
     print(f"load after the gradient timings: {out['load_after_gradients']}")
+    print(f"Taylor test of the gradient w.r.t. all {n} controls: rates {np.round(taylor.rates_1, 3).tolist()}")
     if "algorithm_2_wall_s" in out:
         print(f"Algorithm 2 (homogeneous synthetic, start {out['algorithm_2_start']}): "
               f"{out['algorithm_2_wall_s']:.1f} s, {out['algorithm_2_iterations']} unloading iterations, "
