@@ -21,8 +21,9 @@ import argparse
 import hashlib
 from pathlib import Path
 
-from cardiac_nlp.cli.context import add_output_options, add_parallel_options, positive_int, run_settings
-from cardiac_nlp.errors import InputError
+from cardiac_nlp.cli.context import (add_output_options, add_parallel_options, cli_mesh_error, facet_markers,
+                                     positive_int, run_settings)
+from cardiac_nlp.errors import InputError, MeshError
 
 
 # ------------------------------------------------------------------------------------------------ parsing
@@ -81,6 +82,8 @@ def _add_geometry_options(p, *, mesh_required: bool) -> None:
         g.add_argument("--size", default="small", help="generated mesh size: small (~700 vertices, default), "
                                                        "medium, large")
     g.add_argument("--markers", metavar="endo=T,epi=T,base=T", help="facet tags when the file has no names")
+    g.add_argument("--fix-orientation", action="store_true",
+                   help="repair inverted tetrahedra of the mesh file (swap two vertices of each)")
     g.add_argument("--alpha-endo", type=float, default=40.0,
                    help="rule-based fibre helix angle at the endocardium (deg, default 40 as in Paper III)")
     g.add_argument("--alpha-epi", type=float, default=-50.0,
@@ -88,9 +91,7 @@ def _add_geometry_options(p, *, mesh_required: bool) -> None:
 
 
 def _markers(text):
-    from cardiac_nlp.experiments.lv.model import parse_markers
-
-    return parse_markers(text)
+    return facet_markers(text)
 
 
 # ------------------------------------------------------------------------------------------------ synthetic
@@ -121,11 +122,15 @@ def synthetic_stiffness_handler(args, ctx) -> dict:
     pressures = _float_list(args.pressures, "pressures") if args.pressures else None
     if not (args.spring >= 0):
         raise InputError(f"--spring must be >= 0 kPa/mm, got {args.spring}", field="spring")
-    case = make_stiffness_case(mesh_file=args.mesh, markers=_markers(args.markers),
-                               geometry=getattr(args, "geometry", "human"), size=getattr(args, "size", "small"),
-                               material=material, pressures=pressures, spring=args.spring,
-                               scar=_segments(args.scar), scar_factors=factors, alpha_endo=args.alpha_endo,
-                               alpha_epi=args.alpha_epi, noise=args.noise, seed=args.seed)
+    try:
+        case = make_stiffness_case(mesh_file=args.mesh, markers=_markers(args.markers),
+                                   geometry=getattr(args, "geometry", "human"), size=getattr(args, "size", "small"),
+                                   material=material, pressures=pressures, spring=args.spring,
+                                   scar=_segments(args.scar), scar_factors=factors, alpha_endo=args.alpha_endo,
+                                   alpha_epi=args.alpha_epi, noise=args.noise, seed=args.seed,
+                                   fix_orientation=args.fix_orientation)
+    except MeshError as exc:
+        raise cli_mesh_error(exc) from None
     with ctx.output_dir(args.out, overwrite=args.overwrite) as out:
         paths = write_stiffness_case(case, out)
         atomic_write_json(out / "summary.json", case.info)
@@ -188,8 +193,11 @@ def fit_stiffness_handler(args, ctx) -> dict:
     meas = load_measurements(args.strains, args.volumes)
     series = StrainSeries.from_measurements(meas)
     scar = read_scar_fractions(args.scar_fractions) if args.scar_fractions else None
-    image = load_geometry(args.mesh, markers=_markers(args.markers), alpha_endo=args.alpha_endo,
-                          alpha_epi=args.alpha_epi, fibres=args.fibres)
+    try:
+        image = load_geometry(args.mesh, markers=_markers(args.markers), alpha_endo=args.alpha_endo,
+                              alpha_epi=args.alpha_epi, fibres=args.fibres, fix_orientation=args.fix_orientation)
+    except MeshError as exc:
+        raise cli_mesh_error(exc) from None
     fit = _names(args.fit, "fit")
     values = dict(PAPER2_MATERIAL)
     if args.init:

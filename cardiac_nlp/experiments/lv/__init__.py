@@ -7,7 +7,9 @@ Paper II, contraction states in both spaces:
 
 * :mod:`~.contraction` -- one contraction state: problem and reduced functional;
 * :mod:`~.contraction_fullspace` -- the same as one Pyomo NLP over gamma and the state;
-* :mod:`~.contraction_fit` -- a fit in either space.
+* :mod:`~.contraction_fit` -- a fit in either space;
+* :mod:`~.discovery` -- model-discrepancy discovery on passive filling data (scar by segment, basal spring,
+  fibre angle, loaded reference, atrial tension).
 
 Paper III, heterogeneous stiffness and the unloaded geometry:
 

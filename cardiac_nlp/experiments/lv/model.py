@@ -96,9 +96,11 @@ def _file_fibres(path, n_vertices: int, n_cells: int, R: np.ndarray) -> np.ndarr
 
 def load_geometry(mesh_file=None, *, markers: Mapping[str, int] | None = None, geometry: str = "human",
                   size: str | None = "small", resolution: tuple[int, int, int] | None = None,
-                  alpha_endo: float = 60.0, alpha_epi: float = -60.0, fibres: str = "rule") -> LVGeometry:
-    """The LV geometry: ``mesh_file`` (with facet markers, or ``markers`` = {"endo": tag, ...}) or a generated
-    ellipsoid (``geometry``, ``size`` preset or explicit ``resolution`` = (n_long, n_circ, n_trans)).
+                  alpha_endo: float = 60.0, alpha_epi: float = -60.0, fibres: str = "rule",
+                  fix_orientation: bool = False) -> LVGeometry:
+    """The LV geometry: ``mesh_file`` (with facet markers, or ``markers`` = {"endo": tag, ...}; inverted cells
+    repaired when ``fix_orientation``) or a generated ellipsoid (``geometry``, ``size`` preset or explicit
+    ``resolution`` = (n_long, n_circ, n_trans)).
 
     ``fibres``: ``rule`` -- rule-based from the helix angles; ``file`` -- the mesh file's ``fibre`` and
     ``sheet`` arrays (per cell, or per vertex; rotated with the mesh when it is aligned to its base); ``auto``
@@ -110,7 +112,7 @@ def load_geometry(mesh_file=None, *, markers: Mapping[str, int] | None = None, g
         raise InputError(f"unknown fibre source '{fibres}'", field="fibres", fix=f"use {', '.join(FIBRE_SOURCES)}")
     fib = None
     if mesh_file:
-        mesh = read_mesh(mesh_file, markers, required=("endo", "epi", "base"))
+        mesh = read_mesh(mesh_file, markers, required=("endo", "epi", "base"), fix_orientation=fix_orientation)
         mesh, R, _ = align_to_base(mesh)
         info = {"source": str(mesh_file)}
         if fibres != "rule":

@@ -49,7 +49,7 @@ import scipy.sparse as sp
 from ...errors import ConvergenceError, InputError
 from ...geometry.aha import SEGMENT_NAMES
 from ...geometry.fibres import p1_stiffness
-from ...mechanics.adjoint import adjoint_solve, sensitivity_solve
+from ...mechanics.adjoint import adjoint_solve, tangent_solve
 from ...mechanics.newton import ContinuationSolver, NewtonOptions, NewtonResult
 from ...mechanics.observations import RelativeDeformation
 from ...nlp.controls import Controls
@@ -469,7 +469,7 @@ class StiffnessMisfit(ReducedFunctional):
         """S = -K^{-1} dR/dm on the free dofs (n_free x n_controls), with Newton's factorisation."""
         rhs = -self._input_matrix(res.w, inputs).toarray()
         self.stats["adjoint_solves"] += rhs.shape[1]
-        return sensitivity_solve(self.problem.mechanics, res, rhs)
+        return tangent_solve(self.problem.mechanics, res, rhs)
 
     def _adjoint(self, res: NewtonResult, rhs: np.ndarray) -> np.ndarray:
         self.stats["adjoint_solves"] += 1 if rhs.ndim == 1 else rhs.shape[1]

@@ -102,7 +102,7 @@ def make_stiffness_case(*, mesh_file=None, markers=None, geometry: str = "human"
                         pressures: Sequence[float] | None = None, spring: float = DEFAULT_SPRING,
                         scar: Sequence[int] = (), scar_factors: Mapping[str, float] | None = None,
                         alpha_endo: float = ALPHA_ENDO, alpha_epi: float = ALPHA_EPI, noise: float = 0.0,
-                        seed: int = 0) -> StiffnessCase:
+                        seed: int = 0, fix_orientation: bool = False) -> StiffnessCase:
     """The synthetic case (see the module docstring).  ``pressures`` (kPa, increasing; the first is the image
     pressure) default to (0.1, 0.2) without a scar and to (0, 0.4, ..., 2.0) with one; ``noise`` adds
     Gaussian noise of that standard deviation to the strains."""
@@ -133,7 +133,7 @@ def make_stiffness_case(*, mesh_file=None, markers=None, geometry: str = "human"
         raise InputError(f"noise must be >= 0, got {noise}", field="noise")
 
     g0 = load_geometry(mesh_file, markers=markers, geometry=geometry, size=size, resolution=resolution,
-                       alpha_endo=alpha_endo, alpha_epi=alpha_epi)
+                       alpha_endo=alpha_endo, alpha_epi=alpha_epi, fix_orientation=fix_orientation)
     fib_true = _cell_fibres(g0, alpha_endo, alpha_epi)
     indicator = scar_indicator(g0, scar) if scar else None
     mat = _material(base, indicator, factors)
