@@ -305,3 +305,43 @@ def test_heterogeneous_recovery_of_segmental_averages():
     for n in ("a", "a_f"):
         assert err[n]["max_abs_relative_error_scar"] < 0.10, (n, err[n]["relative_error"])
         assert err[n]["max_abs_relative_error_healthy"] < 0.10, (n, err[n]["relative_error"])
+
+
+# ------------------------------------------------------------------------------------------------ unloading, fixed parameters
+def test_unload_geometry_recovers_the_stress_free_mesh(case, tmp_path, caplog):
+    """Backward displacement with the true parameters: the synthetic image (the truth inflated to 0.1 kPa,
+    0.9 mm away) unloads onto the true zero-pressure mesh; a checkpointed rerun loads every iteration."""
+    from cardiac_nlp.experiments.lv.unloading import unload_geometry
+
+    p0 = case.info["pressures_kPa"][0]
+    ck = Checkpoint(tmp_path, {"case": "unload-geometry"})
+    res = unload_geometry(case.image, HOMOGENEOUS_TRUTH, p0, spring=case.info["spring_kPa_mm"], checkpoint=ck)
+    assert res.converged and res.reinflation_distance_mm < 5e-4
+    assert np.max(np.linalg.norm(res.points - case.truth.points, axis=1)) < 1e-3
+    assert res.rows[0]["reinflation_distance_mm"] > 0.5  # the image itself is far from a fixed point
+    assert res.rows[-1]["reference_volume_mL"] < res.rows[0]["reference_volume_mL"]
+    assert res.geometry.fibres.shape[:2] == (case.image.mesh.n_cells, fibres_per_point(case.image).shape[1])
+    again = unload_geometry(case.image, HOMOGENEOUS_TRUTH, p0, spring=case.info["spring_kPa_mm"], checkpoint=ck)
+    assert again.rows == res.rows
+    np.testing.assert_array_equal(again.points, res.points)
+    same = unload_geometry(case.image, HOMOGENEOUS_TRUTH, 0.0)
+    assert same.converged and same.geometry is case.image
+    with pytest.raises(InputError, match="pressure"):
+        unload_geometry(case.image, HOMOGENEOUS_TRUTH, -0.1)
+    with pytest.raises(InputError, match="fibre mode"):
+        unload_geometry(case.image, HOMOGENEOUS_TRUTH, p0, fibres="rotate")
+
+
+def test_unload_geometry_inverts_the_loaded_reference_of_discovery(coarse):
+    """The discovery package's loaded-reference data (fibres carried to the image by vertex, spring 1):
+    unloading the image with the true material at p_0 gives back the stress-free mesh."""
+    from cardiac_nlp.experiments.lv.discovery import loaded_reference_measurements
+    from cardiac_nlp.experiments.lv.model import PAPER2_MATERIAL
+    from cardiac_nlp.experiments.lv.unloading import unload_geometry
+
+    image, _ = loaded_reference_measurements(coarse, 0.5, [0.5, 1.0], spring=1.0)
+    assert np.max(np.linalg.norm(image.mesh.points - coarse.mesh.points, axis=1)) > 1.0
+    res = unload_geometry(image, PAPER2_MATERIAL, 0.5, spring=1.0, fibres="carry", distance_tol_mm=1e-5)
+    assert res.converged
+    np.testing.assert_allclose(res.points, coarse.mesh.points, atol=1e-4)
+    assert res.geometry.fibres is image.fibres

@@ -11,6 +11,11 @@ alternates a parameter fit with a backward-displacement update (Bols et al. 2013
     until |V(Omega^{j+1}) - V(Omega^j)| < volume_tol (mL)  or  max_v |X^j + u^j - X^0| < distance_tol (mm).
 
 The fixed point is a stress-free reference that the model, inflated to p_0, maps onto the image.
+
+:func:`unload_geometry` is the same backward-displacement fixed point for *given* parameters (no fit):
+geometry + law + parameters + image pressure -> the unloaded reference (vertices and pushed-forward fibres),
+for any caller that models its data from a stress-free state.
+
 Implementation choices:
 
 * The inflation of Omega^j is the time-0 state of the fit on Omega^j (no extra solve).
@@ -38,14 +43,15 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from ...errors import SolverError
+from ...errors import ConvergenceError, InputError, SolverError
 from ...fem.geometry import CellQuadrature
 from ...fem.spaces import P2Space
 from ...mechanics.problem import fibres_at_points
 from ...mesh.tetmesh import TetMesh
 from ...runtime.checkpoint import Checkpoint
-from .model import LVGeometry
-from .stiffness import PARAMETERS, StiffnessMisfit, StiffnessSettings, StrainSeries, fit_stiffness, mean_parameters
+from ...mechanics.newton import ContinuationSolver, NewtonOptions
+from .model import LVGeometry, cavity_volume, lv_mechanics
+from .stiffness import DEFAULT_SPRING, PARAMETERS, StiffnessMisfit, StiffnessSettings, StrainSeries, fit_stiffness, mean_parameters
 
 log = logging.getLogger(__name__)
 
@@ -154,6 +160,142 @@ def backward_displacement_update(image_mesh: TetMesh, X_current: np.ndarray, u_i
         X = X_current + theta * (target - X_current)
         r = ratios(X)
     return BackwardUpdate(X, theta, bad, float(np.min(r)))
+
+
+# ------------------------------------------------------------------------------------------------ fixed parameters
+@dataclass
+class UnloadedGeometry:
+    """The result of :func:`unload_geometry`.
+
+    ``geometry`` is the stress-free reference (the image's cells, facet markers, AHA segments and (c, r, l)
+    directions on the unloaded vertices; fibres per quadrature point, or the image's fibre array when
+    ``fibres="carry"``).  ``rows`` has one entry per iteration: ``iteration``, ``reinflation_distance_mm``
+    (max_v |X^j + u^j - X^0| before the update), ``reference_volume_mL`` (cavity of X^j), ``image_volume_mL``
+    (cavity of the inflated X^j), ``theta`` (1, or the shrink of an update that would invert a cell),
+    ``bad_cells_full_update``, ``newton_iterations``.
+    """
+
+    geometry: LVGeometry
+    converged: bool
+    rows: list[dict]
+    wall_s: float
+
+    @property
+    def points(self) -> np.ndarray:
+        """Unloaded vertex coordinates (n_vertices, 3), in the image mesh's vertex order."""
+        return self.geometry.mesh.points
+
+    @property
+    def iterations(self) -> int:
+        return len(self.rows)
+
+    @property
+    def reinflation_distance_mm(self) -> float:
+        return float(self.rows[-1]["reinflation_distance_mm"])
+
+
+def unload_geometry(image: LVGeometry, material: Mapping[str, float | np.ndarray], pressure: float, *,
+                    law: str = "ho-ti", spring: float = DEFAULT_SPRING, distance_tol_mm: float = 5e-4,
+                    max_iterations: int = 30, fibres: str = "push-forward", min_volume_ratio: float = 0.05,
+                    max_shrinks: int = 12, max_pressure_step: float = 0.25, newton: NewtonOptions | None = None,
+                    quadrature_degree: int = 2, checkpoint: Checkpoint | None = None,
+                    prefix: str = "") -> UnloadedGeometry:
+    """The stress-free reference of ``image`` (imaged at cavity pressure ``pressure``, kPa) for a known material.
+
+    Backward displacement (Bols et al. 2013, the geometry step of Algorithm 2 with the parameters fixed):
+    inflate the current reference X^j to ``pressure`` with ``material`` (the law ``law`` -- ``ho-ti`` takes
+    a, b, a_f, b_f; each a number or one value per vertex -- isochoric, follower pressure on the endocardium,
+    u_z = 0 and springs ``spring`` kPa/mm on the base, as :func:`~.model.lv_mechanics`), get the vertex
+    displacements u^j and set X^{j+1} = X^0 - u^j, until the re-inflated reference is within
+    ``distance_tol_mm`` of the image (max over vertices).  Each inflation starts from the previous one's state
+    (same topology), and falls back to a pressure continuation from zero.
+
+    ``fibres``: ``push-forward`` (default) -- the image fibres mapped to the reference by F(-u), exact per cell
+    (the reference geometry's fibres are then per quadrature point, (n_cells, n_quad, 3, 3)); ``carry`` -- the
+    image's fibre array kept as it is, vertex by vertex (for data whose fibres were defined on the reference
+    vertices and carried to the image unchanged).  An update that would invert or collapse a tetrahedron
+    (volume ratio to the image <= ``min_volume_ratio``) is shrunk and logged.  With ``checkpoint``, every
+    iteration is a unit ``<prefix>unload-geometry-<j>`` and a rerun resumes at the first unfinished one.
+
+    Raises :class:`~cardiac_nlp.errors.InputError` for a negative or non-finite pressure or an unknown fibre
+    mode, :class:`~cardiac_nlp.errors.ConvergenceError` when an inflation fails, and
+    :class:`~cardiac_nlp.errors.SolverError` when even a shrunk update inverts cells.  ``pressure = 0`` returns
+    the image itself.
+    """
+    if not (np.isfinite(pressure) and pressure >= 0):
+        raise InputError(f"the image pressure must be a number >= 0 kPa, got {pressure!r}", field="pressure")
+    if fibres not in ("push-forward", "carry"):
+        raise InputError(f"unknown fibre mode '{fibres}'", field="fibres", fix="use push-forward or carry")
+    if not (np.isfinite(distance_tol_mm) and distance_tol_mm > 0):
+        raise InputError(f"distance_tol_mm must be > 0, got {distance_tol_mm!r}", field="distance_tol_mm")
+    t0 = time.perf_counter()
+    newton = newton or NewtonOptions(atol=1e-10, rtol=1e-12)
+    X0 = image.mesh.points
+    X = X0.copy()
+    rows: list[dict] = []
+    w_prev = None
+    converged = False
+    for j in range(max_iterations):
+        uid = f"{prefix}unload-geometry-{j:03d}"
+        if checkpoint is not None and uid in checkpoint:
+            rec = checkpoint.load(uid)
+            rows.append(rec["row"])
+            w_prev = None  # the state of a loaded iteration is not stored; the next inflation starts afresh
+            if rec["row"]["converged"]:
+                X = np.asarray(rec["points"], float)
+                converged = True
+                break
+            X = np.asarray(rec["next_points"], float)
+            continue
+        geom = image if j == 0 else (reference_geometry(image, X, image.fibres) if fibres == "carry"
+                                     else reference_geometry(image, X))
+        pb = lv_mechanics(geom, material, law=law, spring=spring, quadrature_degree=quadrature_degree)
+        cs = ContinuationSolver(pb, max_increment={"pressure:endo": max_pressure_step}, newton=newton)
+        target = {"pressure:endo": np.array([float(pressure)])}
+        res = None
+        if w_prev is not None:
+            try:
+                res = cs.solve(target, w_prev, pb.with_inputs(target))
+            except ConvergenceError:
+                res = None
+        if res is None:
+            res = cs.solve(target, pb.zero_state(), pb.with_inputs({"pressure:endo": np.array([0.0])}))
+        w_prev = res.w
+        u = pb.space.vertex_displacement(res.w)
+        vol = cavity_volume(pb)
+        row = {"iteration": j, "reinflation_distance_mm": float(np.max(np.linalg.norm(X + u - X0, axis=1))),
+               "reference_volume_mL": float(vol.value_ml(pb.zero_state())), "image_volume_mL": float(vol.value_ml(res.w)),
+               "theta": 1.0, "bad_cells_full_update": 0, "newton_iterations": int(cs.stats["newton_iterations"]),
+               "converged": False}
+        rec: dict[str, Any] = {"points": X, "row": row}
+        if row["reinflation_distance_mm"] < distance_tol_mm:
+            row["converged"] = True
+        else:
+            upd = backward_displacement_update(image.mesh, X, u, min_volume_ratio=min_volume_ratio,
+                                               max_shrinks=max_shrinks)
+            if upd.theta < 1.0:
+                log.warning("unloading iteration %d: the full backward-displacement update would invert or collapse "
+                            "%d tetrahedra (volume ratio <= %g); shrunk to theta = %g", j, upd.n_bad_full,
+                            min_volume_ratio, upd.theta)
+            row["theta"], row["bad_cells_full_update"] = upd.theta, upd.n_bad_full
+            rec["next_points"] = upd.points
+        log.info("unloading iteration %d: re-inflation distance %.3g mm, reference cavity %.3f mL%s", j,
+                 row["reinflation_distance_mm"], row["reference_volume_mL"], " (converged)" if row["converged"] else "")
+        if checkpoint is not None:
+            checkpoint.save(uid, rec)
+        rows.append(row)
+        if row["converged"]:
+            converged = True
+            break
+        X = rec["next_points"]
+    if not converged:
+        log.warning("unloading stopped after %d iterations at a re-inflation distance of %.3g mm (tolerance %g mm)",
+                    len(rows), rows[-1]["reinflation_distance_mm"], distance_tol_mm)
+    if np.array_equal(X, X0):
+        final = image
+    else:
+        final = reference_geometry(image, X, image.fibres) if fibres == "carry" else reference_geometry(image, X)
+    return UnloadedGeometry(final, converged, rows, time.perf_counter() - t0)
 
 
 # ------------------------------------------------------------------------------------------------ algorithm
@@ -293,5 +435,6 @@ def unload(image: LVGeometry, series: StrainSeries, settings: StiffnessSettings,
                            time.perf_counter() - t0, misfit)
 
 
-__all__ = ["UnloadingOptions", "UnloadingResult", "Truth", "unload", "fit_reference", "backward_displacement_update",
+__all__ = ["UnloadingOptions", "UnloadingResult", "Truth", "unload", "fit_reference", "unload_geometry",
+           "UnloadedGeometry", "backward_displacement_update",
            "push_forward_fibres", "cell_map_gradients", "fibres_per_point", "reference_geometry"]
