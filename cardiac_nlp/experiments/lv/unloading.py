@@ -46,10 +46,10 @@ import numpy as np
 from ...errors import ConvergenceError, InputError, SolverError
 from ...fem.geometry import CellQuadrature
 from ...fem.spaces import P2Space
+from ...mechanics.newton import ContinuationSolver, NewtonOptions
 from ...mechanics.problem import fibres_at_points
 from ...mesh.tetmesh import TetMesh
 from ...runtime.checkpoint import Checkpoint
-from ...mechanics.newton import ContinuationSolver, NewtonOptions
 from .model import LVGeometry, cavity_volume, lv_mechanics
 from .stiffness import DEFAULT_SPRING, PARAMETERS, StiffnessMisfit, StiffnessSettings, StrainSeries, fit_stiffness, mean_parameters
 
