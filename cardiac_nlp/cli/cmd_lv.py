@@ -10,15 +10,18 @@
   (eq. 3.11) per pressure step, with the deformed mesh as VTU/XDMF and a figure.
 * ``lv synthetic --case NAME`` -- synthetic measurements of a case from :data:`SYNTHETIC_CASES` (mesh with
   markers, strains CSV, pressure/volume CSV and a ``truth`` folder), e.g. ``contraction`` and
-  ``dyssynchronous`` (Paper II §3.2.4, Table 3.1 noise with ``--noise``).
+  ``dyssynchronous`` (Paper II §3.2.4, Table 3.1 noise with ``--noise``) and ``stiffness`` (Paper III
+  §4.3.1, with ``--scar`` a heterogeneous case).
 * ``lv fit-contraction`` -- Paper II assimilation: a, a_f from the atrial-systole volumes, then gamma per
   vertex (or one global gamma) at every later point from segment strains and cavity volumes.
+* ``lv fit-stiffness`` -- Paper III (:mod:`cardiac_nlp.cli.lv_stiffness`).
 """
 from __future__ import annotations
 
 import json
+import math
 
-from cardiac_nlp.cli.context import add_output_options, positive_int
+from cardiac_nlp.cli.context import add_output_options, cli_mesh_error, facet_markers, positive_int
 from cardiac_nlp.errors import InputError, MeshError
 
 
@@ -38,33 +41,7 @@ def _add_mesh_options(p) -> None:
 
 
 def _markers(text: str | None) -> dict | None:
-    if not text:
-        return None
-    out = {}
-    for item in text.split(","):
-        name, _, tag = item.partition("=")
-        try:
-            out[name.strip()] = int(tag)
-        except ValueError:
-            raise InputError(f"bad marker '{item}'", field="markers",
-                             fix="write e.g. --markers endo=30,epi=40,base=10") from None
-    return out
-
-
-#: the command line's wording of the mesh repairs that :func:`cardiac_nlp.mesh.io.read_mesh` takes as keywords
-CLI_REMEDIES = {
-    "marker_names": "name the facet groups in the file (gmsh physical names), or pass "
-                    "--markers endo=T,epi=T,base=T with the file's facet tags",
-    "fix_orientation": "re-mesh, or pass --fix-orientation to swap two vertices of each inverted cell",
-}
-
-
-def cli_mesh_error(exc: MeshError) -> MeshError:
-    """``exc`` with its fix in command-line terms (``--markers``, ``--fix-orientation``)."""
-    fix = CLI_REMEDIES.get(exc.remedy)
-    if fix is None:
-        return exc
-    return MeshError(exc.problem, source=exc.source, field=exc.field, fix=fix, remedy=exc.remedy)
+    return facet_markers(text)
 
 
 def _load(args):
@@ -173,6 +150,8 @@ SYNTHETIC_CASES = {
                     "Paper II: Gaussian gamma wave from apex to base, 8 points (3 atrial systole)"),
     "dyssynchronous": ("cardiac_nlp.experiments.lv.contraction_synthetic:write_dyssynchronous_case",
                        "Paper II: as 'contraction' but the lateral wall contracts two points late"),
+    "stiffness": ("cardiac_nlp.cli.lv_stiffness:write_stiffness_synthetic",
+                  "Paper III: image loaded at the first pressure, homogeneous (§4.3.1) or with --scar"),
 }
 
 
@@ -228,6 +207,8 @@ def _add_contraction_mesh_options(p, *, size_default: str | None) -> None:
                                                   "markers endo, epi, base; default: a generated ellipsoid")
     g.add_argument("--markers", metavar="endo=T,epi=T,base=T",
                    help="facet tags of an imported mesh when the file has no marker names")
+    g.add_argument("--fix-orientation", action="store_true",
+                   help="repair inverted tetrahedra of an imported mesh (swap two vertices of each)")
     g.add_argument("--geometry", default=None, help="generated geometry: human (default) or land2015")
     g.add_argument("--size", default=size_default,
                    help="generated mesh size: small (~700 vertices), medium (~2,700), large (~10,000)"
@@ -248,6 +229,17 @@ def synthetic_handler(args, ctx) -> dict:
     from cardiac_nlp.runtime.checkpoint import atomic_write_json
 
     writer = _synthetic_case(args.case)
+    if args.case == "stiffness" and args.noise is True:
+        raise InputError("the stiffness case needs the noise level", field="noise",
+                         fix="give the standard deviation of the strain noise, e.g. --noise 0.01")
+    if args.noise not in (None, True) and not (math.isfinite(args.noise) and args.noise >= 0):
+        raise InputError(f"--noise must be a number >= 0, got {args.noise}", field="noise")
+    if args.case != "stiffness":
+        given = [f"--{k.replace('_', '-')}" for k in ("scar", "scar_factors", "material", "pressures")
+                 if getattr(args, k) is not None]
+        if given:
+            raise InputError(f"{', '.join(given)} belong to the stiffness case", field="case",
+                             fix="drop them or use --case stiffness")
     if args.spring is not None and not args.spring >= 0:
         raise InputError("--spring must be >= 0 kPa/mm", field="spring")
     options = {k: v for k, v in vars(args).items() if not callable(v)}
@@ -274,12 +266,17 @@ def _register_synthetic(sub) -> None:
                                    "direction,strain), pressures and volumes (volumes.csv: time,pressure_kPa,"
                                    f"volume_mL) and the true fields (truth/).  Cases: {cases}.")
     p.add_argument("--case", default="contraction", help=f"one of {', '.join(SYNTHETIC_CASES)} (default contraction)")
-    p.add_argument("--noise", action="store_true",
-                   help="add measurement noise (contraction cases: Table 3.1 strain random walk with drift "
-                        "correction, N(0, 4.3 mL) volumes)")
+    p.add_argument("--noise", nargs="?", type=float, const=True, default=None, metavar="SIGMA",
+                   help="add measurement noise: contraction cases the Table 3.1 model (strain random walk with "
+                        "drift correction, N(0, 4.3 mL) volumes; no value); stiffness Gaussian strain noise of "
+                        "standard deviation SIGMA")
     p.add_argument("--seed", type=int, default=0, help="seed of the noise (default 0)")
-    p.add_argument("--spring", type=float, default=None, help="basal spring stiffness (kPa/mm; default 1.0)")
+    p.add_argument("--spring", type=float, default=None,
+                   help="basal spring stiffness (kPa/mm; default 1.0, stiffness case 0.1 as in Paper III)")
     _add_contraction_mesh_options(p, size_default=None)
+    from cardiac_nlp.cli.lv_stiffness import add_synthetic_stiffness_options
+
+    add_synthetic_stiffness_options(p)
     add_output_options(p)
     p.set_defaults(handler=synthetic_handler)
 
@@ -361,7 +358,6 @@ def _sweep_points(text: str, contraction_points: list[int]) -> list[int] | None:
 def fit_contraction_handler(args, ctx) -> dict:
     """``lv fit-contraction``: see :func:`_register_fit_contraction`."""
     import time
-    from pathlib import Path
 
     import numpy as np
 
@@ -634,3 +630,8 @@ def register(subparsers) -> None:
     f.set_defaults(handler=inflate_handler)
     _register_synthetic(sub)
     _register_fit_contraction(sub)
+
+    # ---- Paper III: heterogeneous stiffness and the unloaded geometry (cardiac_nlp.cli.lv_stiffness)
+    from cardiac_nlp.cli.lv_stiffness import register_fit_stiffness
+
+    register_fit_stiffness(sub)

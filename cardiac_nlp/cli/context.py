@@ -45,7 +45,7 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
-from cardiac_nlp.errors import InputError
+from cardiac_nlp.errors import InputError, MeshError
 from cardiac_nlp.runtime.folder_lock import FolderLock
 
 LOGGER_NAME = "cardiac_nlp"
@@ -451,6 +451,33 @@ def positive_float(text: str) -> float:
     if not (math.isfinite(value) and value > 0):
         raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
     return value
+
+
+def facet_markers(text: str | None) -> dict | None:
+    """``--markers endo=30,epi=40,base=10`` -> {"endo": 30, ...}; a malformed item is an InputError whose fix
+    is stated as the option."""
+    from cardiac_nlp.experiments.lv.model import parse_markers
+
+    try:
+        return parse_markers(text)
+    except InputError as exc:
+        raise InputError(exc.problem, field="markers", fix="write e.g. --markers endo=30,epi=40,base=10") from None
+
+
+#: the command line's wording of the mesh repairs that :func:`cardiac_nlp.mesh.io.read_mesh` takes as keywords
+CLI_REMEDIES = {
+    "marker_names": "name the facet groups in the file (gmsh physical names), or pass "
+                    "--markers endo=T,epi=T,base=T with the file's facet tags",
+    "fix_orientation": "re-mesh, or pass --fix-orientation to swap two vertices of each inverted cell",
+}
+
+
+def cli_mesh_error(exc: MeshError) -> MeshError:
+    """``exc`` with its fix in command-line terms (``--markers``, ``--fix-orientation``)."""
+    fix = CLI_REMEDIES.get(exc.remedy)
+    if fix is None:
+        return exc
+    return MeshError(exc.problem, source=exc.source, field=exc.field, fix=fix, remedy=exc.remedy)
 
 
 def add_output_options(parser: argparse.ArgumentParser, *, default: str | None = None) -> None:

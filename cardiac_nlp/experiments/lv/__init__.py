@@ -1,7 +1,10 @@
-"""The left ventricle (thesis Papers II and III): data, forward model and the estimation problems.
+"""The left ventricle (thesis Papers II and III).
 
-* :mod:`~.data` -- strain and pressure/volume CSV files, :class:`~.data.LVMeasurements`;
-* :mod:`~.model` -- geometry (generated or read), fibres, AHA segments, the mechanics problem;
+Shared: :mod:`~.data` (strain, pressure/volume and scar-fraction CSVs), :mod:`~.model` (geometry, fibres,
+segments, the forward model).
+
+Paper II, contraction states in both spaces:
+
 * :mod:`~.contraction` -- one contraction point (Paper II eq. 3.16): model, misfit and the reduced
   functional with its adjoint gradient and 52-residual Gauss-Newton matrix, regional or global gamma;
 * :mod:`~.contraction_fullspace` -- the same as one Pyomo NLP over gamma and the state;
@@ -15,4 +18,14 @@
   L-corners; :mod:`~.contraction_figures` -- Figs. 3.3, 3.5-3.7, 3.9 and gamma bull's-eyes;
 * :mod:`~.discovery` -- model-discrepancy discovery on passive filling data (scar by segment, basal spring,
   fibre angle, loaded reference, atrial tension).
+
+Paper III, heterogeneous stiffness and the unloaded geometry:
+
+* :mod:`~.stiffness` -- the data (eq. 4.5), smoothing (eq. 4.6) and reduced functional of the four P1 fields;
+* :mod:`~.unloading` -- Algorithm 2: backward displacement, fibre push-forward, inversion-safe updates;
+* :mod:`~.lcurve` -- the L-corner of the smoothing weight;
+* :mod:`~.stiffness_synthetic` -- the synthetic cases (homogeneous §4.3.1, a scar);
+* :mod:`~.stiffness_fit` -- the workflow of ``lv fit-stiffness`` (starts, lam, post-processing, truth);
+* :mod:`~.equibiaxial`, :mod:`~.klotz` -- analytic equibiaxial stresses, the Klotz EDPVR;
+* :mod:`~.stiffness_figures` -- Figs. 4.5-4.11.
 """

@@ -268,6 +268,8 @@ def _case_writer(case: str):
             geom["size"] = None
         else:
             geom.setdefault("size", "medium")  # Paper II: ~2,700 vertices
+        if options.get("fix_orientation"):
+            geom["fix_orientation"] = True
         spring = options.get("spring")
         syn = synthetic_contraction(case=case, noise=bool(options.get("noise")), seed=int(options.get("seed") or 0),
                                     spring=1.0 if spring is None else float(spring), progress=progress, **geom)
