@@ -2,7 +2,8 @@
 
 Default: the fibre rotation against the rule, the segment shares, every candidate column (forward
 sensitivities) against finite differences and the adjoint gradient, a negative control and a one-segment
-scar (each named effect must be the true one and remove >= 80 % of the misfit).  ``-m slow``: a scar in two segments, a basal spring, a fibre-angle offset, a loaded reference
+scar (each named effect must be the true one and remove >= 80 % of the misfit), the exact loaded reference
+against its generator.  ``-m slow``: a scar in two segments, a basal spring, a fibre-angle offset, a loaded reference
 geometry, atrial tension, and the command on CSV files.  All on a coarse ellipsoid (86 vertices).
 """
 from __future__ import annotations
@@ -15,6 +16,7 @@ import pytest
 
 from cardiac_nlp.cli.main import main
 from cardiac_nlp.discovery.loop import discover
+from cardiac_nlp.errors import InputError
 from cardiac_nlp.experiments.lv.discovery import (LVDiscovery, LVPassiveModel, loaded_reference_measurements,
                                                   rotate_fibres, segment_shares, synthetic_measurements)
 from cardiac_nlp.experiments.lv.model import load_geometry
@@ -49,8 +51,7 @@ def test_segment_shares_are_a_partition_of_unity(geom):
 def test_candidate_columns_match_finite_differences_and_the_adjoint(geom):
     meas = synthetic_measurements(geom, PRESSURES, scar={3: 1.0}, log_spring=0.3)
     lv = LVPassiveModel(geom, meas)
-    values = {"a": 1.1, "a_f": 2.4, "scar_3": 0.2, "log_spring": 0.1, "fibre_offset_deg": 2.0, "p0_kPa": 0.1,
-              "Ta_kPa": 0.3}
+    values = {"a": 1.1, "a_f": 2.4, "scar_3": 0.2, "log_spring": 0.1, "fibre_offset_deg": 2.0, "Ta_kPa": 0.3}
     names = [n for n in values if n != "a_f"]  # a_f enters exactly as a does
     pb, results = lv.solve(values)
     obs0 = lv.observations(pb, results)
@@ -128,14 +129,38 @@ def test_fibre_angle_offset_is_named(geom):
 
 @pytest.mark.slow
 def test_loaded_image_geometry_names_the_loaded_reference(geom):
-    """The first-order candidate (load p - p_0 on the image geometry) is ranked first and removes two thirds
-    of the misfit (measured: 0.0577 -> 0.0189); the rest is the prestress stiffening that only the exact
-    unloading (fixed-point Algorithm 2) reproduces."""
+    """The loaded reference is ranked first and its refit (unloading inside every evaluation) removes the
+    misfit down to the noise, with p_0 near the true 0.5 kPa."""
     image, meas = loaded_reference_measurements(geom, 0.5, [0.5, 1.0, 1.5], noise=0.002, seed=1)
     res = discover(LVDiscovery(image, meas), max_steps=1, confirm=2)
     _report(res)
     assert res.added[0] == "loaded-reference" and res.steps()[0]["rank"] == 1
-    assert 1 - res.steps()[0]["misfit_after"] / res.initial.misfit >= 0.6
+    assert 1 - res.steps()[0]["misfit_after"] / res.initial.misfit >= 0.8
+    assert res.final.params["p0_kPa"] == pytest.approx(0.5, abs=0.1)
+
+
+def test_exact_loaded_reference_reproduces_data_made_on_the_unloaded_geometry(geom):
+    """With the true p_0 and material, the unloaded reference is the stress-free mesh and the model's
+    strains and volumes on the loaded image are the generator's; the p_0 column (one-sided difference)
+    matches a second-order one-sided difference."""
+    from cardiac_nlp.experiments.lv.model import PAPER2_MATERIAL
+
+    image, meas = loaded_reference_measurements(geom, 0.5, [0.5, 1.0])
+    lv = LVPassiveModel(image, meas)
+    vals = {"a": PAPER2_MATERIAL["a"], "a_f": PAPER2_MATERIAL["a_f"], "p0_kPa": 0.5}
+    pb, results = lv.solve(vals)
+    np.testing.assert_allclose(lv.observations(pb, results), lv.data_vector(), atol=1e-9)
+    np.testing.assert_allclose(lv.unloaded_reference(vals).mesh.points, geom.mesh.points, atol=1e-7)
+    at0 = {**vals, "p0_kPa": 0.0}
+    pb0, res0 = lv.solve(at0)
+    o0 = lv.observations(pb0, res0)
+    J = lv.jacobian(pb0, res0, at0, ["a", "p0_kPa"])
+    h = 1e-3
+    o1, o2 = (lv.observations(*lv.solve({**at0, "p0_kPa": t})) for t in (h, 2 * h))
+    fd = (4 * o1 - 3 * o0 - o2) / (2 * h)
+    assert np.max(np.abs(J[:, 1] - fd)) < 1e-3 * np.max(np.abs(fd))
+    with pytest.raises(InputError):
+        lv.adjoint_gradient(vals, ["a"], np.ones(len(lv.rows)))
 
 
 @pytest.mark.slow

@@ -12,9 +12,12 @@ geometry) and the cavity volumes (eq. 3.13) measured at the time points of an
 ``basal-spring``       the basal spring stiffness k -> k exp(theta) (thesis §4.4)
 ``fibre-angle``        a helix-angle offset theta (degrees) of every fibre (f, n rotated about s)
 ``loaded-reference``   the image geometry is loaded by a residual cavity pressure p_0 = theta >= 0 (kPa;
-                       thesis §3.4.3: missing unloading), in its first-order form: the image state is the
-                       equilibrium at p_0, so the data at pressure p are modelled by the load p - p_0
-                       (p_0 at most the lowest measured pressure: the image is the least loaded state)
+                       thesis §3.4.3: missing unloading): the stress-free reference is the backward-
+                       displacement fixed point (Algorithm 2 with the parameters given,
+                       :func:`~.unloading.unload_geometry`, fibres carried by vertex) that the model
+                       inflated to p_0 maps onto the image; the states at the measured pressures are solved on
+                       it and observed relative to the image state (p_0 at most the lowest measured
+                       pressure: the image is the least loaded state)
 ``atrial-tension``     residual active tension T_a = theta >= 0 (kPa, active stress along f) at the last
                        time point (atrial systole, thesis §4.4)
 =====================  ===================================================================================
@@ -31,9 +34,13 @@ Residuals: strains (dimensionless) and relative volume errors (V - V_obs) / V_ob
 thesis's objective eq. 3.16 with alpha = 1/2); regions segment x direction x time point, the volume as
 segment ``cavity``; each sequence runs over the segments of one direction and time point.
 
+With p_0 > 0 the observations depend on the parameters through the unloaded reference as well; their
+Jacobian is then a forward difference of whole evaluations (unloading warm-started from the last
+reference, tolerance :data:`UNLOADING_TOL_MM`), and at p_0 = 0 the p_0 column is the one-sided difference
+of the same exact model (the other columns stay forward sensitivities).
+
 The regional-stiffness refit here is per AHA segment (a different, coarser model than the P1 stiffness
-fields of Paper III), and the loaded reference is scored and refitted in its first-order form (the
-fixed-point unloading of Algorithm 2 is the exact one).
+fields of Paper III).
 """
 from __future__ import annotations
 
@@ -68,6 +75,10 @@ ROUND_OFF = 1e-20
 TA_UPPER = 20.0
 #: step of the central difference of the residual in the fibre angle (degrees)
 FIBRE_ANGLE_STEP = 0.05
+#: re-inflation distance (mm) at which the unloaded reference of a loaded image is accepted
+UNLOADING_TOL_MM = 1e-9
+#: relative step of the forward differences through the unloading (p_0: this many kPa)
+UNLOADED_FD_STEP = 1e-5
 
 
 def rotate_fibres(fibres: np.ndarray, degrees: float) -> np.ndarray:
@@ -164,7 +175,9 @@ class LVPassiveModel:
         self._problem: MechanicsProblem | None = None
         self._offset = 0.0
         self._states: list | None = None
-        self.stats = {"forward_solves": 0, "newton_iterations": 0, "sensitivity_solves": 0}
+        self._reference: np.ndarray | None = None  # last unloaded reference (warm start of the next)
+        self.stats = {"forward_solves": 0, "newton_iterations": 0, "sensitivity_solves": 0,
+                      "unloading_iterations": 0}
         self._obs_index()
 
     # -- observations ----------------------------------------------------------------------------------------
@@ -230,16 +243,72 @@ class LVPassiveModel:
         last = k == self.meas.n_times - 1
         return {"a": values["a"] * s, "a_f": values["a_f"] * s,
                 "spring:base": np.array([self.spring * math.exp(float(values.get("log_spring", 0.0)))]),
-                "pressure:endo": np.array([float(self.meas.pressure_kPa[k]) - float(values.get("p0_kPa", 0.0))]),
+                "pressure:endo": np.array([float(self.meas.pressure_kPa[k])]),
                 "Ta": np.array([float(values.get("Ta_kPa", 0.0)) if last else 0.0])}
 
+    def material_fields(self, values: Mapping) -> dict:
+        """The law's parameters at the vertices (a, a_f scaled by the scar candidates; b, b_f held)."""
+        s = self.stiffness_scale(values)
+        return {"a": values["a"] * s, "b": self.material["b"], "a_f": values["a_f"] * s, "b_f": self.material["b_f"]}
+
+    def unloaded_reference(self, values: Mapping):
+        """The stress-free reference of the image geometry loaded by ``values["p0_kPa"]`` for these
+        parameters (:func:`~.unloading.unload_geometry`, fibres carried by vertex, warm-started from the last
+        reference)."""
+        from .unloading import unload_geometry
+
+        offset = float(values.get("fibre_offset_deg", 0.0))
+        image = self.geom if offset == 0.0 else LVGeometry(self.geom.mesh, rotate_fibres(self.geom.fibres, offset),
+                                                           self.geom.segments, self.geom.directions,
+                                                           dict(self.geom.info))
+        un = unload_geometry(image, self.material_fields(values), float(values["p0_kPa"]),
+                             spring=self.spring * math.exp(float(values.get("log_spring", 0.0))),
+                             fibres="carry", distance_tol_mm=UNLOADING_TOL_MM, max_iterations=200,
+                             newton=self.newton, quadrature_degree=self.quadrature_degree, start=self._reference)
+        if not un.converged:
+            raise ConvergenceError(f"unloading by {values['p0_kPa']:g} kPa did not converge "
+                                   f"(re-inflation distance {un.reinflation_distance_mm:.3g} mm)")
+        self._reference = un.points.copy()
+        self.stats["unloading_iterations"] += un.iterations
+        return un.geometry
+
+    def _solve_unloaded(self, values: Mapping) -> tuple[MechanicsProblem, list]:
+        """States on the unloaded reference at the image pressure and every measured pressure, returned as
+        displacements from the image state in the image problem's space (the observation operators live
+        on the image geometry)."""
+        ref = self.unloaded_reference(values)
+        offset = float(values.get("fibre_offset_deg", 0.0))
+        pb_img = self.problem(offset)
+        nv = ref.n_vertices
+        fields = {"a": np.full(nv, self.material["a"]), "b": self.material["b"],
+                  "a_f": np.full(nv, self.material["a_f"]), "b_f": self.material["b_f"], "Ta": 0.0}
+        pb = MechanicsProblem(ref.mesh, self.model, fields, fibres=ref.fibres,
+                              quadrature_degree=self.quadrature_degree,
+                              **lv_boundary_conditions(spring=self.spring, pressure=0.0))
+        cs = ContinuationSolver(pb, max_increment={"pressure:endo": 0.25, "Ta": 2.0}, newton=self.newton)
+        first = self.state_inputs(values, 0)
+        base = cs.solve({**first, "pressure:endo": np.array([float(values["p0_kPa"])]), "Ta": np.array([0.0])},
+                        pb.zero_state(), pb.with_inputs({**first, "pressure:endo": np.array([0.0]),
+                                                         "Ta": np.array([0.0])}))
+        self.stats["newton_iterations"] += base.iterations
+        w, start = base.w, dict(pb.inputs)
+        results = []
+        for k in range(self.meas.n_times):
+            res, inputs = self._solve_state(pb, cs, values, k, w, start)
+            w, start = res.w, inputs
+            results.append((_Relative(res.w - base.w, res.iterations), inputs))
+        self.stats["forward_solves"] += 1
+        return pb_img, results
+
     def solve(self, values: Mapping) -> tuple[MechanicsProblem, list]:
-        """Newton results at every time point.
+        """Newton results at every time point (with p_0 > 0: :meth:`_solve_unloaded`).
 
         Each state continues from the same time point of the last solve (new parameters, same data: a few
         Newton steps); the first solve, or one whose warm start fails, follows the pressures from the
         unloaded state in time order.
         """
+        if float(values.get("p0_kPa", 0.0)) > 0.0:
+            return self._solve_unloaded(values)
         offset = float(values.get("fibre_offset_deg", 0.0))
         pb = self.problem(offset)
         cs = ContinuationSolver(pb, max_increment={"pressure:endo": 0.25, "Ta": 2.0, "a": 0.5 * values["a"],
@@ -299,8 +368,6 @@ class LVPassiveModel:
             return field_jacobian("a") @ (values["a"] * chi) + field_jacobian("a_f") @ (values["a_f"] * chi)
         if name == "log_spring":
             return pb.input_jacobian(w, "spring:base", inputs).toarray().ravel() * float(inputs["spring:base"][0])
-        if name == "p0_kPa":
-            return -pb.input_jacobian(w, "pressure:endo", inputs).toarray().ravel()
         if name == "Ta_kPa":
             return pb.input_jacobian(w, "Ta", inputs).toarray().ravel()
         if name == "fibre_offset_deg":
@@ -317,9 +384,35 @@ class LVPassiveModel:
             return (rp - rm) / (2 * h)
         raise InputError(f"unknown LV parameter '{name}'", field="parameters")
 
+    def _difference_columns(self, values, names, obs0) -> np.ndarray:
+        """Forward differences of the observations (through the unloaded reference); p_0 steps upwards
+        from its value (one-sided at p_0 = 0)."""
+        keep = (self._states, self._reference)
+        cols = []
+        for n in names:
+            h = UNLOADED_FD_STEP * (1.0 if n == "p0_kPa" else max(abs(float(values.get(n, 0.0))), 1.0))
+            step = {**values, n: float(values.get(n, 0.0)) + h}
+            if n == "p0_kPa" and step[n] > float(np.min(self.meas.pressure_kPa)):
+                step[n], h = float(values[n]) - h, -h
+            cols.append((self.observations(*self.solve(step)) - obs0) / h)
+            self._reference = keep[1]
+        self._states, self._reference = keep
+        return np.column_stack(cols) if cols else np.zeros((len(self.rows), 0))
+
     def jacobian(self, pb, results, values, names) -> np.ndarray:
-        """d observations / d parameters (n_obs, len(names)) by forward sensitivities."""
+        """d observations / d parameters (n_obs, len(names)): forward sensitivities of the states, or, with
+        p_0 > 0 (and for the p_0 column), differences through the unloaded reference."""
         names = list(names)
+        if float(values.get("p0_kPa", 0.0)) > 0.0 or "p0_kPa" in names:
+            obs0 = self.observations(pb, results)
+            if float(values.get("p0_kPa", 0.0)) > 0.0:
+                return self._difference_columns(values, names, obs0)
+            other = [n for n in names if n != "p0_kPa"]
+            J = np.zeros((len(self.rows), len(names)))
+            if other:
+                J[:, [names.index(n) for n in other]] = self.jacobian(pb, results, values, other)
+            J[:, names.index("p0_kPa")] = self._difference_columns(values, ["p0_kPa"], obs0)[:, 0]
+            return J
         J = np.zeros((len(self.rows), len(names)))
         if not names:
             return J
@@ -347,7 +440,10 @@ class LVPassiveModel:
         return J
 
     def adjoint_gradient(self, values, names, residual_weights) -> np.ndarray:
-        """dS/dtheta of S = sum w r^2 by one adjoint solve per state (K_FF^T lam = dS/dw_F), for checks."""
+        """dS/dtheta of S = sum w r^2 by one adjoint solve per state (K_FF^T lam = dS/dw_F), for checks of
+        the models on the image geometry (no loaded reference)."""
+        if "p0_kPa" in names or float(values.get("p0_kPa", 0.0)) > 0.0:
+            raise InputError("the adjoint check covers the models without a loaded reference", field="p0_kPa")
         pb, results = self.solve(values)
         r = self.observations(pb, results) - self.data_vector()
         g = np.zeros(len(names))
@@ -368,6 +464,14 @@ class LVPassiveModel:
                     continue
                 g[j] -= float(lam @ np.asarray(self._dR(pb, res, inputs, values, n, cache)).ravel())
         return g
+
+
+@dataclass
+class _Relative:
+    """A state's displacement from the image state (the observed motion on a loaded image)."""
+
+    w: np.ndarray
+    iterations: int
 
 
 class LVRestriction(ReducedFunctional):

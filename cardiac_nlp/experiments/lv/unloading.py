@@ -199,7 +199,7 @@ def unload_geometry(image: LVGeometry, material: Mapping[str, float | np.ndarray
                     max_iterations: int = 30, fibres: str = "push-forward", min_volume_ratio: float = 0.05,
                     max_shrinks: int = 12, max_pressure_step: float = 0.25, newton: NewtonOptions | None = None,
                     quadrature_degree: int = 2, checkpoint: Checkpoint | None = None,
-                    prefix: str = "") -> UnloadedGeometry:
+                    prefix: str = "", start: np.ndarray | None = None) -> UnloadedGeometry:
     """The stress-free reference of ``image`` (imaged at cavity pressure ``pressure``, kPa) for a known material.
 
     Backward displacement (Bols et al. 2013, the geometry step of Algorithm 2 with the parameters fixed):
@@ -216,6 +216,8 @@ def unload_geometry(image: LVGeometry, material: Mapping[str, float | np.ndarray
     vertices and carried to the image unchanged).  An update that would invert or collapse a tetrahedron
     (volume ratio to the image <= ``min_volume_ratio``) is shrunk and logged.  With ``checkpoint``, every
     iteration is a unit ``<prefix>unload-geometry-<j>`` and a rerun resumes at the first unfinished one.
+    ``start``: vertex coordinates of a first guess of the reference (e.g. the reference of nearby
+    parameters; default the image itself).
 
     Raises :class:`~cardiac_nlp.errors.InputError` for a negative or non-finite pressure or an unknown fibre
     mode, :class:`~cardiac_nlp.errors.ConvergenceError` when an inflation fails, and
@@ -232,6 +234,11 @@ def unload_geometry(image: LVGeometry, material: Mapping[str, float | np.ndarray
     newton = newton or NewtonOptions(atol=1e-10, rtol=1e-12)
     X0 = image.mesh.points
     X = X0.copy()
+    if start is not None:
+        start = np.asarray(start, float)
+        if start.shape != X0.shape or not np.all(np.isfinite(start)):
+            raise InputError(f"the starting reference must be finite vertex coordinates {X0.shape}", field="start")
+        X = start.copy()
     rows: list[dict] = []
     w_prev = None
     converged = False
@@ -247,8 +254,8 @@ def unload_geometry(image: LVGeometry, material: Mapping[str, float | np.ndarray
                 break
             X = np.asarray(rec["next_points"], float)
             continue
-        geom = image if j == 0 else (reference_geometry(image, X, image.fibres) if fibres == "carry"
-                                     else reference_geometry(image, X))
+        geom = image if np.array_equal(X, X0) else (reference_geometry(image, X, image.fibres) if fibres == "carry"
+                                                    else reference_geometry(image, X))
         pb = lv_mechanics(geom, material, law=law, spring=spring, quadrature_degree=quadrature_degree)
         cs = ContinuationSolver(pb, max_increment={"pressure:endo": max_pressure_step}, newton=newton)
         target = {"pressure:endo": np.array([float(pressure)])}
