@@ -10,6 +10,12 @@ Kernels (inputs per point: F row-major (9), p, fibres f|s|n (9), fields (k)):
   * ``tangent``: the same plus A = dP_total/dF (81, row-major [iJ, kL])
   * ``fields``:  dP_total/dfields (9 x k, row-major)
   * ``energy``:  psi
+  * ``lagrangian`` (compiled on first use, in its own library): second derivatives of the point Lagrangian
+    phi = G : P_total(F, p, m) + mu (J - 1) for a given 3x3 G and scalar mu (the gradient of a displacement
+    multiplier and the value of a pressure multiplier at the point), with respect to z = (F, p, m):
+    d2phi/dF2 (81, [iJ, kL]), d2phi/dF dp (9), d2phi/dF dm (9 x k, row-major [iJ, k]) and d2phi/dm2 (k x k).
+    d2phi/dp2 = d2phi/dp dm = 0 because P_total = dpsi/dF + p cof(F).  Summed over quadrature points they
+    give the Hessian of lambda^T R(w, m), the equilibrium rows' share of a full-space Lagrangian Hessian.
 """
 from __future__ import annotations
 
@@ -151,15 +157,44 @@ class MaterialKernels:
         self.library = _compile(fns, tag) if compile else None
         self.functions = {fn.name(): fn for fn in fns}
         self.compiled = self.library is not None
+        self._compile_requested = compile
         self._tag = tag
         self._maps: dict[tuple[str, int], ca.Function] = {}
         self.n_fields = len(model.field_names)
+        self._second_library: _BatchLibrary | None = None
+        self._second_built = False
 
-    def _call(self, kind: str, F, p, fib, m):
+    def _lagrangian_function(self) -> ca.Function:
+        """phi = G : P_total + mu (J - 1): its (F, p, m) second derivatives (see the module docstring)."""
+        s = self.model.symbols()
+        G = ca.SX.sym("G", 9)
+        mu = ca.SX.sym("mu")
+        phi = ca.dot(G, s["P"]) + mu * s["Jm1"]
+        z = ca.vertcat(s["F"], s["p"], s["m"])
+        H = ca.hessian(phi, z)[0]
+        k = self.n_fields
+        blocks = [ca.reshape(H[0:9, 0:9].T, 81, 1), H[0:9, 9], ca.reshape(H[0:9, 10:10 + k].T, 9 * k, 1),
+                  ca.reshape(H[10:10 + k, 10:10 + k].T, k * k, 1)]
+        return ca.Function(f"lagrangian_{self._tag}", [s["F"], s["p"], s["fib"], s["m"], G, mu],
+                           [ca.densify(b) for b in blocks], ["F", "p", "fib", "m", "G", "mu"],
+                           ["HFF", "HFp", "HFm", "Hmm"])
+
+    def _ensure_second(self) -> None:
+        if self._second_built:
+            return
+        fn = self._lagrangian_function()
+        self.functions[fn.name()] = fn
+        if self._compile_requested:
+            self._second_library = _compile([fn], f"lagrangian_{self._tag}")
+        self._second_built = True
+
+    def _call(self, kind: str, F, p, fib, m, *extra):
         n = F.shape[0]
-        if self.library is not None:
-            return self.library(f"{kind}_{self._tag}", [F.reshape(n, 9), p.reshape(n, 1), fib.reshape(n, 9),
-                                                         m.reshape(n, -1)])
+        library = self._second_library if kind == "lagrangian" else self.library
+        arrays = [F.reshape(n, 9), p.reshape(n, 1), fib.reshape(n, 9), m.reshape(n, -1)]
+        arrays += [a.reshape(n, -1) for a in extra]
+        if library is not None:
+            return library(f"{kind}_{self._tag}", arrays)
         key = (kind, n)
         fm = self._maps.get(key)
         if fm is None:
@@ -168,8 +203,7 @@ class MaterialKernels:
             fm = fn.map(n, "thread", threads) if threads > 1 and n >= 256 else fn.map(n, "serial")
             self._maps = {k: v for k, v in self._maps.items() if k[0] != kind}  # keep one size per kind
             self._maps[key] = fm
-        out = fm(np.ascontiguousarray(F.reshape(n, 9).T), p.reshape(1, n), np.ascontiguousarray(fib.reshape(n, 9).T),
-                 np.ascontiguousarray(m.reshape(n, -1).T))
+        out = fm(*[np.ascontiguousarray(a.T) for a in arrays])
         if not isinstance(out, (list, tuple)):
             out = [out]
         return [o.full().T for o in out]
@@ -194,6 +228,17 @@ class MaterialKernels:
     def energy(self, F, p, fib, m):
         (e,) = self._call("energy", F, p, fib, m)
         return e.reshape(-1)
+
+    def lagrangian_hessian(self, F, p, fib, m, G, mu):
+        """Second derivatives of phi = G : P_total(F, p, m) + mu (J - 1) at n points.
+
+        F (n,3,3), p (n,), fib (n,9), m (n,k), G (n,3,3), mu (n,) -> d2phi/dF2 (n,3,3,3,3) [i,J,k,L],
+        d2phi/dF dp (n,3,3), d2phi/dF dm (n,3,3,k), d2phi/dm2 (n,k,k).
+        """
+        self._ensure_second()
+        HFF, HFp, HFm, Hmm = self._call("lagrangian", F, p, fib, m, G, mu)
+        n, k = F.shape[0], self.n_fields
+        return HFF.reshape(n, 3, 3, 3, 3), HFp.reshape(n, 3, 3), HFm.reshape(n, 3, 3, k), Hmm.reshape(n, k, k)
 
 
 def kernels_for(model: ConstitutiveModel) -> MaterialKernels:

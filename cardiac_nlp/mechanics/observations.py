@@ -113,6 +113,26 @@ class CavityVolume:
              + np.einsum("q,qb,fqk->fbk", self.w, self.dN[:, :, 1], np.cross(xq, x1)))
         return -np.bincount(self.dofs.ravel(), g.reshape(-1), self.space.n_dofs) / 3.0
 
+    def hessian_blocks(self, w) -> np.ndarray:
+        """d2V/dx_b,i dx_c,k per endocardial facet, (nf, 18, 18) over :attr:`dofs` (the integrand is the
+        triple product [x, x_,1, x_,2], so each entry is linear in the positions)."""
+        x = self._positions(w)
+        xq = np.einsum("qa,fak->fqk", self.N, x)
+        x1 = np.einsum("qa,fak->fqk", self.dN[:, :, 0], x)
+        x2 = np.einsum("qa,fak->fqk", self.dN[:, :, 1], x)
+        N, d1, d2 = self.N, self.dN[:, :, 0], self.dN[:, :, 1]
+
+        def pair(a, b):  # a_b b_c - b_b a_c per point
+            return np.einsum("qb,qc->qbc", a, b) - np.einsum("qb,qc->qbc", b, a)
+
+        eps = np.zeros((3, 3, 3))
+        for i, k, j in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
+            eps[i, k, j], eps[k, i, j] = 1.0, -1.0
+        H = (np.einsum("q,qbc,ikn,fqn->fbick", self.w, pair(N, d1), eps, x2, optimize=True)
+             - np.einsum("q,qbc,ikn,fqn->fbick", self.w, pair(N, d2), eps, x1, optimize=True)
+             + np.einsum("q,qbc,ikn,fqn->fbick", self.w, pair(d1, d2), eps, xq, optimize=True))
+        return -H.reshape(-1, 18, 18) / 3.0
+
     def values(self, w) -> np.ndarray:
         return np.array([self.value(w)])
 

@@ -1,0 +1,485 @@
+"""K load states of one mechanics problem at once: residuals, Jacobians and the Lagrangian Hessian.
+
+An all-at-once (full-space) optimiser treats the states w_1..w_K of a :class:`~.problem.MechanicsProblem`
+(one per load: shear amount, pressure, contraction) and the control fields m as unknowns together.  It needs,
+at every iterate, for all states at once,
+
+* the free residual rows R_F(w_k, m_k) and linear functionals t_o = e_o . R(w_k, m_k) of the full residual
+  (e.g. the consistent reaction of a loaded plate),
+* their Jacobian with respect to (w_F,k, m_k), and
+* the Hessian of the Lagrangian part  sum_k Lambda_k^T R(w_k, m_k)  for given multipliers Lambda_k
+  over all dofs (the equilibrium multipliers on the free rows plus the functionals' multipliers times e_o).
+
+:class:`StateBatch` computes them with the forward solver's own pieces: the compiled point kernels of the
+law (``kernels.stress`` / ``tangent`` / ``field_derivatives`` and the second-derivative kernel
+``lagrangian_hessian``), the element forms of :mod:`.forms` (``tangent_blocks`` assembles the Hessian's
+displacement-pressure block from d2phi/dF2 and d2phi/dF dp exactly as it assembles the tangent from A and
+cof(F)) and the fixed-pattern :class:`~cardiac_nlp.fem.assembly.SparseAssembler`.  One kernel call covers the
+quadrature points of all K states; patterns are built for one state and replicated.
+
+Control fields are law fields (material parameters, gamma, ...) given per state as a vector ``M[k]``: the
+concatenation of the fields in ``controls`` order, each a constant (1 value) or a P1 field (one value per
+vertex).  Other fields, Dirichlet values, pressures and spring stiffnesses come from the states' inputs.
+
+Column layout of the matrices: the free dofs of state 0, 1, .., K-1 (state-major), then the controls of
+state 0, .., K-1.  Row layout of the Jacobian: the free rows of state 0, .., K-1, then the functionals.
+The Hessian is returned as its lower triangle (row >= col) in the same column layout.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Mapping, Sequence
+
+import numpy as np
+import scipy.sparse as sp
+
+from ..errors import InputError
+from ..fem.assembly import SparseAssembler
+from ..fem.geometry import FacetQuadrature
+from . import forms
+from .problem import Inputs, MechanicsProblem
+
+#: Levi-Civita symbol eps[i, k, j]
+_LEVI_CIVITA = np.zeros((3, 3, 3))
+for _i, _k, _j in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
+    _LEVI_CIVITA[_i, _k, _j], _LEVI_CIVITA[_k, _i, _j] = 1.0, -1.0
+
+
+def facet_quadrature(pb: MechanicsProblem, marker) -> tuple[np.ndarray, np.ndarray, FacetQuadrature]:
+    """P2 nodes (nf, 6), displacement dofs (nf, 18) and the problem's quadrature of the facets ``marker``."""
+    ids = pb.mesh.facets_of(marker)
+    tri = pb.mesh.facets[ids]
+    nodes = pb.space.p2.facet_nodes(tri)
+    dofs = (3 * nodes[:, :, None] + np.arange(3)).reshape(len(ids), 18)
+    return nodes, dofs, FacetQuadrature(pb.mesh, nodes, tri, pb.cq.degree)
+
+
+def follower_pressure_hessian(fq: FacetQuadrature, lam_nodes: np.ndarray) -> np.ndarray:
+    """Hessian of lam^T R_pressure at unit pressure (bilinear in the positions, so independent of them).
+
+    ``lam_nodes`` (nf, 6, 3) multipliers of the facets' displacement rows; returns (nf, 18, 18):
+    d2/dx_b,i dx_c,k  sum_q w_q lam_q . (x_,1 x x_,2) = sum_q w_q (N_b,1 N_c,2 - N_b,2 N_c,1) eps_ikj lam_q,j.
+    """
+    lam_q = np.einsum("qa,faj->fqj", fq.N, lam_nodes)
+    d1, d2 = fq.dN[:, :, 0], fq.dN[:, :, 1]
+    pair = np.einsum("qb,qc->qbc", d1, d2) - np.einsum("qb,qc->qbc", d2, d1)  # (nq, 6, 6)
+    H = np.einsum("q,qbc,ikj,fqj->fbick", fq.w, pair, _LEVI_CIVITA, lam_q, optimize=True)
+    return H.reshape(-1, 18, 18)
+
+
+@dataclass
+class _FieldLayout:
+    name: str
+    index: int  # position among the law's fields
+    size: int  # 1 (constant) or n_vertices (P1)
+    offset: int  # first entry in a state's control vector
+
+
+@dataclass
+class _Facets:
+    key: str
+    nodes: np.ndarray  # (nf, 6)
+    dofs: np.ndarray  # (nf, 18)
+    quad: FacetQuadrature
+    values: np.ndarray  # (K,) pressure or stiffness per state
+    mass: np.ndarray | None = None  # springs: (nf, 18, 18) per unit stiffness
+
+
+class StateBatch:
+    """Residual rows, functionals, Jacobian and Lagrangian Hessian of K states of ``problem`` (module doc).
+
+    Parameters
+    ----------
+    problem:
+        the mechanics problem (mesh, law, fibres, boundary conditions).
+    inputs:
+        one inputs dict per state (Dirichlet values, pressures, springs, values of the non-control fields).
+    controls:
+        ordered ``{field name: 1 | n_vertices}``: the law fields that are variables.
+    functionals:
+        ``(state index, e)`` pairs, e over all dofs: the linear functionals t = e . R_full(w_k, m_k).
+    """
+
+    def __init__(self, problem: MechanicsProblem, inputs: Sequence[Inputs], controls: Mapping[str, int], *,
+                 functionals: Sequence[tuple[int, np.ndarray]] = ()):
+        pb = self.problem = problem
+        self.K = K = len(inputs)
+        if K == 0:
+            raise InputError("a state batch needs at least one state", field="states")
+        self.inputs = [pb.with_inputs(i) for i in inputs]
+        space, cq = pb.space, pb.cq
+        self.n_dofs, self.n_u = space.n_dofs, space.n_u
+        self.free = pb.free
+        self.n_free = pb.n_free
+        nc, nq = cq.dx.shape
+        self.nc, self.nq = nc, nq
+        names = pb.model.field_names
+        self.fields: list[_FieldLayout] = []
+        offset = 0
+        for name, size in controls.items():
+            if name not in names:
+                raise InputError(f"unknown field '{name}' of the law {pb.model.key}", field="controls",
+                                 fix=f"use {', '.join(names)}")
+            if size not in (1, pb.mesh.n_vertices):
+                raise InputError(f"control field '{name}' has {size} values", field=name,
+                                 fix=f"give 1 or {pb.mesh.n_vertices} (one per vertex)")
+            self.fields.append(_FieldLayout(name, names.index(name), int(size), offset))
+            offset += int(size)
+        self.n_m = offset
+        control_index = [f.index for f in self.fields]
+        self._control_columns = np.array(control_index, dtype=np.int64)
+        self._all_controls = control_index == list(range(len(names)))
+
+        # per-point geometry of all states
+        self._dN = np.ascontiguousarray(np.broadcast_to(cq.dN, (K, nc, nq, 10, 3)).reshape(K * nc, nq, 10, 3))
+        self._dN_rows = np.ascontiguousarray(cq.dN.transpose(0, 2, 1, 3).reshape(nc, 10, nq * 3))  # [c, a, (q, J)]
+        self._dx = np.ascontiguousarray(np.tile(cq.dx, (K, 1)))
+        self._fib = np.ascontiguousarray(np.tile(pb.fibres, (K, 1)))
+        self._N1 = cq.N1
+        self._cell_nodes = space.p2.cell_nodes
+        self._cells = pb.mesh.cells
+        self._cd = space.cell_dofs
+        self._fixed_fields = np.stack([pb.fields_at_points(i) for i in self.inputs])  # (K, nc*nq, n_fields)
+        self._body = None
+        if pb.body_force is not None:
+            Re = -np.einsum("cq,qa,cqi->cai", cq.dx, cq.N2, pb.body_force).reshape(nc, 30)
+            self._body = np.bincount(self._cd[:, :30].ravel(), Re.ravel(), self.n_dofs)
+        self._pressure = []
+        for bc in pb.pressure:
+            nodes, dofs, quad = facet_quadrature(pb, bc.marker)
+            vals = np.array([float(i[bc.key][0]) for i in self.inputs])
+            self._pressure.append(_Facets(bc.key, nodes, dofs, quad, vals))
+        self._springs = []
+        for bc in pb.springs:
+            nodes, dofs, quad = facet_quadrature(pb, bc.marker)
+            vals = np.array([float(i[bc.key][0]) for i in self.inputs])
+            self._springs.append(_Facets(bc.key, nodes, dofs, quad, vals, forms.facet_mass(quad, bc.components)))
+
+        # control "dofs" of each cell: constants map to one entry, P1 fields to the cell's vertices;
+        # basis[q, j, b]: value at point q of field j from local control entry b
+        loc, blocks = [], []
+        for f in self.fields:
+            if f.size == 1:
+                loc.append(np.full((nc, 1), f.offset))
+                blocks.append(np.ones((nq, 1)))
+            else:
+                loc.append(f.offset + self._cells)
+                blocks.append(self._N1)
+        self._m_local = np.hstack(loc).astype(np.int64) if loc else np.zeros((nc, 0), np.int64)
+        self._constant_controls = all(f.size == 1 for f in self.fields)
+        n_loc = self._m_local.shape[1]
+        self._m_basis = np.zeros((nq, len(self.fields), n_loc))
+        start = 0
+        for j, b in enumerate(blocks):
+            self._m_basis[:, j, start:start + b.shape[1]] = b
+            start += b.shape[1]
+        self._build_patterns(functionals)
+        self._cache_key: bytes | None = None
+        self._cache: dict = {}
+        self.stats = {"kernel_points": 0, "evaluations": 0, "jacobians": 0, "hessians": 0}
+
+    # ------------------------------------------------------------------ patterns
+    def _single_state_blocks(self):
+        """(row dofs, col dofs) blocks of one state in the column space [n_dofs w, n_m controls]."""
+        cd = self._cd
+        mcols = self.n_dofs + self._m_local
+        blocks = [(cd, cd)]
+        blocks += [(f.dofs, f.dofs) for f in self._pressure + self._springs]
+        return blocks, (cd[:, :30], mcols)
+
+    def _build_patterns(self, functionals) -> None:
+        n_dofs, n_m, K = self.n_dofs, self.n_m, self.K
+        free_mask = self.problem.free_mask
+        col_keep = np.concatenate([free_mask, np.ones(n_m, bool)])
+        square, (mrow, mcol) = self._single_state_blocks()
+        # Jacobian of one state: free rows x [free w, m]
+        jac_blocks = square + [(mrow, mcol)]
+        self._jac_asm = SparseAssembler([b[0] for b in jac_blocks], [b[1] for b in jac_blocks],
+                                        (n_dofs, n_dofs + n_m), free_mask, col_keep)
+        r1, c1 = self._csr_coordinates(self._jac_asm)
+        # Hessian of one state: symmetric over [free w, m] (w-w cells and pressure facets, w-m, m-w, m-m)
+        hess_blocks = [(self._cd, self._cd)] + [(f.dofs, f.dofs) for f in self._pressure]
+        mm_rows = self.n_dofs + self._m_local
+        hess_blocks += [(mrow, mcol), (mcol, mrow), (mm_rows, mm_rows)]
+        self._hess_asm = SparseAssembler([b[0] for b in hess_blocks], [b[1] for b in hess_blocks],
+                                         (n_dofs + n_m,) * 2, col_keep, col_keep)
+        hr, hc = self._csr_coordinates(self._hess_asm)
+        self._hess_lower = hr >= hc
+        hr, hc = hr[self._hess_lower], hc[self._hess_lower]
+
+        nf = self.n_free
+        self.n_columns = K * nf + K * n_m
+        k = np.arange(K)[:, None]
+        self._eq_rows = (k * nf + r1[None, :]).ravel()
+        self._eq_cols = self._global_columns(c1[None, :], k).ravel()
+        self.hessian_rows = self._global_columns(hr[None, :], k).ravel()
+        self.hessian_cols = self._global_columns(hc[None, :], k).ravel()
+        swap = self.hessian_rows < self.hessian_cols  # m columns of state k come after all states' w
+        self.hessian_rows[swap], self.hessian_cols[swap] = self.hessian_cols[swap], self.hessian_rows[swap]
+
+        # functionals: their support cells and facets, one assembler for all of them
+        self.n_functionals = len(functionals)
+        self._functionals = []
+        rows_b, cols_b = [], []
+        for o, (state, e) in enumerate(functionals):
+            e = np.asarray(e, float).reshape(-1)
+            if e.shape != (n_dofs,) or not 0 <= int(state) < K:
+                raise InputError(f"functional {o}: state {state} with {e.size} coefficients", field="functionals",
+                                 fix=f"give (state index < {K}, vector of {n_dofs})")
+            cells = np.flatnonzero((e[self._cd] != 0).any(axis=1))
+            facets = [np.flatnonzero((e[f.dofs] != 0).any(axis=1)) for f in self._pressure + self._springs]
+            self._functionals.append((int(state), e, cells, facets))
+            base = int(state) * (n_dofs + n_m)
+            rows_b.append(np.full((cells.size, 1), o))
+            cols_b.append(base + self._cd[cells])
+            for f, ids in zip(self._pressure + self._springs, facets):
+                rows_b.append(np.full((ids.size, 1), o))
+                cols_b.append(base + f.dofs[ids])
+            rows_b.append(np.full((cells.size, 1), o))
+            cols_b.append(base + n_dofs + self._m_local[cells])
+        self._E = None
+        if functionals:
+            ext_keep = np.tile(col_keep, K)
+            self._fun_asm = SparseAssembler(rows_b, cols_b, (self.n_functionals, K * (n_dofs + n_m)), None, ext_keep)
+            fr, fc = self._csr_coordinates(self._fun_asm)  # fc: among the kept columns, state-major [free w, m]
+            per = nf + n_m
+            self._fun_rows = K * nf + fr
+            self._fun_cols = self._global_columns(fc % per, fc // per)
+            E = np.zeros((self.n_functionals, K, n_dofs))
+            for o, (state, e, _, _) in enumerate(self._functionals):
+                E[o, state] = e
+            self._E = sp.csr_matrix(E.reshape(self.n_functionals, K * n_dofs))
+        else:
+            self._fun_rows = self._fun_cols = np.zeros(0, np.int64)
+        self.jacobian_rows = np.concatenate([self._eq_rows, self._fun_rows])
+        self.jacobian_cols = np.concatenate([self._eq_cols, self._fun_cols])
+        self.n_rows = K * nf + self.n_functionals
+
+    @staticmethod
+    def _assemble(asm: SparseAssembler, element_matrices: list) -> np.ndarray:
+        """Values of ``asm``'s fixed pattern (CSR order) from element matrices, without building a matrix."""
+        vals = np.concatenate([np.asarray(m).reshape(-1) for m in element_matrices])
+        return np.bincount(asm.inverse, weights=vals[asm.entry_mask], minlength=asm.nnz)
+
+    @staticmethod
+    def _csr_coordinates(asm: SparseAssembler) -> tuple[np.ndarray, np.ndarray]:
+        indptr = np.asarray(asm.indptr, np.int64)
+        rows = np.repeat(np.arange(indptr.size - 1), np.diff(indptr))
+        return rows, np.asarray(asm.indices, np.int64)
+
+    def _global_columns(self, local, state):
+        """Batch column of local column ``local`` (kept [free w, m] numbering) of ``state``."""
+        nf = self.n_free
+        local = np.asarray(local, np.int64)
+        state = np.broadcast_to(np.asarray(state, np.int64), np.broadcast(local, state).shape)
+        return np.where(local < nf, state * nf + local, self.K * nf + state * self.n_m + (local - nf))
+
+    # ------------------------------------------------------------------ states
+    def full_states(self, W) -> np.ndarray:
+        """(K, n_dofs) states with the Dirichlet values of each state's inputs."""
+        W = np.asarray(W, float).reshape(self.K, self.n_dofs)
+        return np.stack([self.problem.apply_dirichlet(w, i) for w, i in zip(W, self.inputs)])
+
+    def _gradients(self, nodal_u) -> np.ndarray:
+        """sum_a u_a,i dN_a,J at every point of every state, (K*nc*nq, 3, 3), from (K, n_nodes, 3)."""
+        ue = nodal_u[:, self._cell_nodes].transpose(0, 1, 3, 2)[:, :, None]  # (K, nc, 1, 3, 10)
+        return np.matmul(ue, self.problem.cq.dN[None]).reshape(-1, 3, 3)
+
+    def _p1_points(self, vertex_values) -> np.ndarray:
+        """Point values of P1 fields (K, n_vertices) -> (K*nc*nq,)."""
+        return np.matmul(vertex_values[:, self._cells], self._N1.T).reshape(-1)
+
+    def _points(self, W, M):
+        K, nc, nq = self.K, self.nc, self.nq
+        F = self._gradients(W[:, :self.n_u].reshape(K, -1, 3)) + np.eye(3)
+        pq = self._p1_points(W[:, self.n_u:])
+        fields = self._fixed_fields.copy()
+        for f in self.fields:
+            v = M[:, f.offset:f.offset + f.size]
+            if f.size == 1:
+                fields[:, :, f.index] = v
+            else:
+                fields[:, :, f.index] = self._p1_points(v).reshape(K, nc * nq)
+        return F, pq, fields.reshape(K * nc * nq, -1)
+
+    def _key(self, W, M) -> bytes:
+        return W.tobytes() + M.tobytes()
+
+    def _evaluate(self, W, M, need: str) -> dict:
+        """Kernel results at (W, M), cached for the last point: ``need`` is "points", "stress" or "tangent"."""
+        W = np.ascontiguousarray(W, float).reshape(self.K, self.n_dofs)
+        M = np.ascontiguousarray(M, float).reshape(self.K, self.n_m)
+        key = self._key(W, M)
+        if key != self._cache_key:
+            self._cache_key = key
+            F, pq, fields = self._points(W, M)
+            self._cache = {"W": W, "M": M, "F": F, "p": pq, "fields": fields}
+        c = self._cache
+        kern = self.problem.kernels
+        if need == "stress" and "P" not in c:
+            c["P"], c["Jm1"], c["cof"] = kern.stress(c["F"], c["p"], self._fib, c["fields"])
+            self.stats["kernel_points"] += c["F"].shape[0]
+        if need == "tangent" and "A" not in c:
+            c["P"], c["Jm1"], c["cof"], c["A"] = kern.tangent(c["F"], c["p"], self._fib, c["fields"])
+            dPdm = kern.field_derivatives(c["F"], c["p"], self._fib, c["fields"])
+            c["dPdm"] = dPdm if self._all_controls else dPdm[..., self._control_columns]
+            self.stats["kernel_points"] += 2 * c["F"].shape[0]
+        return c
+
+    # ------------------------------------------------------------------ values
+    def residuals(self, W, M) -> np.ndarray:
+        """Full residuals R(w_k, m_k), (K, n_dofs)."""
+        c = self._evaluate(W, M, "stress")
+        if "R" in c:
+            return c["R"]
+        K, nc, n_dofs = self.K, self.nc, self.n_dofs
+        Re = np.hstack([forms.residual_u(self._dN, self._dx, c["P"]), forms.residual_p(self._dx, self._N1, c["Jm1"])])
+        R = np.stack([np.bincount(self._cd.ravel(), Re[k * nc:(k + 1) * nc].ravel(), n_dofs) for k in range(K)])
+        Wm = c["W"]
+        u = Wm[:, :self.n_u].reshape(K, -1, 3)
+        X = self.problem.space.p2.node_coords
+        for f in self._pressure:
+            x = (X[f.nodes][None] + u[:, f.nodes]).reshape(-1, 6, 3)
+            Rf = forms.follower_pressure(f.quad, x, 1.0, False)[0].reshape(K, -1, 18) * f.values[:, None, None]
+            for k in range(K):
+                R[k] += np.bincount(f.dofs.ravel(), Rf[k].ravel(), n_dofs)
+        for f in self._springs:
+            Rs = np.einsum("fab,kfb->kfa", f.mass, Wm[:, f.dofs]) * f.values[:, None, None]
+            for k in range(K):
+                R[k] += np.bincount(f.dofs.ravel(), Rs[k].ravel(), n_dofs)
+        if self._body is not None:
+            R += self._body
+        c["R"] = R
+        self.stats["evaluations"] += 1
+        return R
+
+    def free_residuals(self, W, M) -> np.ndarray:
+        """R_F of every state, (K, n_free)."""
+        return self.residuals(W, M)[:, self.free]
+
+    def functional_values(self, W, M) -> np.ndarray:
+        """t_o = e_o . R_full(w_k, m_k) of every functional, (n_functionals,)."""
+        if self._E is None:
+            return np.zeros(0)
+        return self._E @ self.residuals(W, M).reshape(-1)
+
+    # ------------------------------------------------------------------ Jacobian
+    def _control_rows(self, point_derivative) -> np.ndarray:
+        """(K*nc, 30, n_local_m): sum_q dx dN_aJ D_iJ,j basis_jb of per-point derivatives D (n, 3, 3, n_ctrl)
+        (the element form of :func:`~.forms.field_rows` summed against the control basis)."""
+        K, nc, nq = self.K, self.nc, self.nq
+        n_loc = self._m_local.shape[1]
+        if not self.fields:
+            return np.zeros((K * nc, 30, 0))
+        D = point_derivative.reshape(K, nc, nq, 3, 3, -1) * self._dx.reshape(K, nc, nq, 1, 1, 1)
+        D = D.transpose(0, 1, 2, 4, 3, 5)  # [k, c, q, J, i, j]
+        if self._constant_controls:  # basis = identity
+            B = np.ascontiguousarray(D).reshape(K, nc, nq * 3, 3 * n_loc)
+        else:
+            B = np.matmul(D[..., None, :], self._m_basis[None, None, :, None, None])  # [.., J, i, 1, b]
+            B = B.reshape(K, nc, nq * 3, 3 * n_loc)
+        rows = np.matmul(self._dN_rows[None], B)  # (K, nc, 10, 3 n_loc): [a, (i, b)]
+        return rows.reshape(K * nc, 30, n_loc)
+
+    def jacobian(self, W, M) -> np.ndarray:
+        """Jacobian values in (:attr:`jacobian_rows`, :attr:`jacobian_cols`) order."""
+        c = self._evaluate(W, M, "tangent")
+        if "J" in c:
+            return c["J"]
+        K, nc = self.K, self.nc
+        Ke = forms.tangent_blocks(self._dN, self._dx, self._N1, c["A"], c["cof"])  # (K*nc, 34, 34)
+        Km = self._control_rows(c["dPdm"])  # (K*nc, 30, n_loc)
+        Wm = c["W"]
+        u = Wm[:, :self.n_u].reshape(K, -1, 3)
+        X = self.problem.space.p2.node_coords
+        facet_K = []
+        for f in self._pressure:
+            x = (X[f.nodes][None] + u[:, f.nodes]).reshape(-1, 6, 3)
+            Kf = forms.follower_pressure(f.quad, x, 1.0, True)[1].reshape(K, -1, 18, 18)
+            facet_K.append(Kf * f.values[:, None, None, None])
+        for f in self._springs:
+            facet_K.append(f.mass[None] * f.values[:, None, None, None])
+        data = [self._assemble(self._jac_asm, [Ke[k * nc:(k + 1) * nc]] + [fk[k] for fk in facet_K]
+                               + [Km[k * nc:(k + 1) * nc]]) for k in range(K)]
+        if self._functionals:
+            data.append(self._functional_jacobian(Ke, Km, facet_K))
+        c["J"] = np.concatenate(data)
+        self.stats["jacobians"] += 1
+        return c["J"]
+
+    def _functional_jacobian(self, Ke, Km, facet_K) -> np.ndarray:
+        nc = self.nc
+        entries = []
+        for state, e, cells, facets in self._functionals:
+            ke = Ke[state * nc + cells]
+            entries.append(np.einsum("ca,cab->cb", e[self._cd[cells]], ke))
+            for f, fk, ids in zip(self._pressure + self._springs, facet_K, facets):
+                entries.append(np.einsum("fa,fab->fb", e[f.dofs[ids]], fk[state][ids]))
+            entries.append(np.einsum("ca,cab->cb", e[self._cd[cells, :30]], Km[state * nc + cells]))
+        return self._assemble(self._fun_asm, entries)
+
+    def jacobian_matrix(self, W, M) -> sp.csr_matrix:
+        """The Jacobian as a sparse (:attr:`n_rows`, :attr:`n_columns`) matrix (tests, diagnostics)."""
+        return sp.csr_matrix((self.jacobian(W, M), (self.jacobian_rows, self.jacobian_cols)),
+                             shape=(self.n_rows, self.n_columns))
+
+    # ------------------------------------------------------------------ Hessian
+    def multipliers(self, lam_free, lam_functionals=None) -> np.ndarray:
+        """Lambda over all dofs, (K, n_dofs): ``lam_free`` (K, n_free) on the free rows plus sum_o mu_o e_o."""
+        Lam = np.zeros((self.K, self.n_dofs))
+        Lam[:, self.free] = np.asarray(lam_free, float).reshape(self.K, self.n_free)
+        if self._functionals and lam_functionals is not None:
+            for (state, e, _, _), mu in zip(self._functionals, np.asarray(lam_functionals, float)):
+                Lam[state] += mu * e
+        return Lam
+
+    def hessian(self, W, M, Lam) -> np.ndarray:
+        """Lower-triangle values of  sum_k Hess_{(w_F,k, m_k)} Lambda_k^T R(w_k, m_k)  in
+        (:attr:`hessian_rows`, :attr:`hessian_cols`) order; ``Lam`` (K, n_dofs) from :meth:`multipliers`."""
+        c = self._evaluate(W, M, "points")
+        K, nc = self.K, self.nc
+        Lam = np.asarray(Lam, float).reshape(K, self.n_dofs)
+        lam_u = Lam[:, :self.n_u].reshape(K, -1, 3)
+        G = self._gradients(lam_u)
+        mu = self._p1_points(Lam[:, self.n_u:])
+        HFF, HFp, HFm, Hmm = self.problem.kernels.lagrangian_hessian(c["F"], c["p"], self._fib, c["fields"], G, mu)
+        self.stats["kernel_points"] += c["F"].shape[0]
+        He = forms.tangent_blocks(self._dN, self._dx, self._N1, HFF, HFp)  # (K*nc, 34, 34)
+        ctrl = self._control_columns
+        if not self._all_controls:
+            HFm, Hmm = HFm[..., ctrl], Hmm[:, ctrl][:, :, ctrl]
+        Hum = self._control_rows(HFm)  # (K*nc, 30, n_loc)
+        Hmm_e = self._control_block(Hmm)
+        facet_H = []
+        for f in self._pressure:
+            Hf = follower_pressure_hessian(f.quad, lam_u[:, f.nodes].reshape(-1, 6, 3)).reshape(K, -1, 18, 18)
+            facet_H.append(Hf * f.values[:, None, None, None])
+        out = []
+        for k in range(K):
+            s = slice(k * nc, (k + 1) * nc)
+            blocks = [He[s]] + [fh[k] for fh in facet_H] + [Hum[s], Hum[s].transpose(0, 2, 1), Hmm_e[s]]
+            out.append(self._assemble(self._hess_asm, blocks)[self._hess_lower])
+        self.stats["hessians"] += 1
+        return np.concatenate(out)
+
+    def _control_block(self, Hmm) -> np.ndarray:
+        """(K*nc, n_loc, n_loc): sum_q dx basis_q^T Hmm_q basis_q per cell."""
+        Kc = self.K * self.nc
+        n_loc = self._m_local.shape[1]
+        if not self.fields:
+            return np.zeros((Kc, 0, 0))
+        nj = len(self.fields)
+        H = Hmm.reshape(Kc, self.nq, nj, nj) * self._dx[:, :, None, None]
+        B = self._m_basis  # (nq, nj, n_loc)
+        HB = np.matmul(H, B[None])  # (Kc, nq, nj, n_loc)
+        BT = B.transpose(0, 2, 1)[None]  # (1, nq, n_loc, nj)
+        return np.matmul(BT, HB).sum(axis=1).reshape(Kc, n_loc, n_loc)
+
+    def hessian_matrix(self, W, M, Lam) -> sp.csr_matrix:
+        """The full symmetric Hessian as a sparse matrix (tests, diagnostics)."""
+        L = sp.csr_matrix((self.hessian(W, M, Lam), (self.hessian_rows, self.hessian_cols)),
+                          shape=(self.n_columns,) * 2)
+        return (L + L.T - sp.diags(L.diagonal())).tocsr()
+
+
+__all__ = ["StateBatch", "facet_quadrature", "follower_pressure_hessian"]
