@@ -6,11 +6,13 @@
     subject to  g_lower <= g(x) <= g_upper
                 x_lower <=  x   <= x_upper
 
-where x are the *non-fixed* variables that appear in an active constraint or the objective (in order of
-first appearance), g are the active constraint bodies in the orientation of Pyomo's
-``Constraint.to_bounded_expression()`` (the one the NL writer, hence AMPL/IPOPT, uses), and fixed
-variables and mutable Params are constants.  Evaluation goes through the expression templates of
-:mod:`cardiac_nlp.nlp.pyomo_templates`: no Python loop over constraints runs in any callback.
+where x are the *non-fixed* variables that appear in an active constraint, a grey-box block or the objective
+(in order of first appearance), g are the active constraint bodies in the orientation of Pyomo's
+``Constraint.to_bounded_expression()`` (the one the NL writer, hence AMPL/IPOPT, uses) followed by the rows of
+the active ``ExternalGreyBoxBlock`` s (equalities c(u) = 0, then outputs h(u) - y = 0;
+:mod:`cardiac_nlp.nlp.pyomo_greybox`), and fixed variables and mutable Params are constants.  Evaluation goes
+through the expression templates of :mod:`cardiac_nlp.nlp.pyomo_templates` (no Python loop over constraints
+runs in any callback) and the grey-box models' own callbacks.
 
 The IPOPT driver of such a model lives in :mod:`cardiac_nlp.nlp.pyomo_ipopt`.
 """
@@ -24,6 +26,7 @@ from pyomo.core.base.constraint import Constraint
 from pyomo.core.base.objective import Objective
 
 from cardiac_nlp.errors import InputError
+from cardiac_nlp.nlp.pyomo_greybox import GreyBoxRows, greybox_block_type
 from cardiac_nlp.nlp.pyomo_templates import (CompiledRows, TemplateCollector, VariableIndex,
                                               scatter_add)
 
@@ -47,7 +50,11 @@ class PyomoNLP:
     Attributes
     ----------
     pyomo_variables, pyomo_constraints:
-        the Pyomo ``VarData`` of each column and ``ConstraintData`` of each row.
+        the Pyomo ``VarData`` of each column and ``ConstraintData`` of each algebraic row (the first
+        ``len(pyomo_constraints)`` rows; the grey-box rows follow, see :attr:`greybox`).
+    greybox:
+        the :class:`~cardiac_nlp.nlp.pyomo_greybox.GreyBoxRows` of the model's grey-box blocks
+        (``greybox.block_rows(block)`` gives a block's row slices).
     objective_component:
         the active ``ObjectiveData`` or ``None``.
     objective_sign:
@@ -82,6 +89,10 @@ class PyomoNLP:
             self.pyomo_constraints.append(con)
             lower_bounds.append(-np.inf if lower is None else lower)
             upper_bounds.append(np.inf if upper is None else upper)
+        greybox_blocks = list(model.component_data_objects(greybox_block_type(), active=True, descend_into=True))
+        self.greybox = GreyBoxRows(greybox_blocks, variable_index, len(self.pyomo_constraints))
+        lower_bounds.extend([0.0] * self.greybox.n_rows)
+        upper_bounds.extend([0.0] * self.greybox.n_rows)
         objective_terms = TemplateCollector(variable_index, ungrouped=ungrouped)
         if self.objective_component is not None:
             objective_terms.add_row(0, self.objective_component.expr)
@@ -98,6 +109,8 @@ class PyomoNLP:
         self.g_lower = np.asarray(lower_bounds, dtype=np.float64)
         self.g_upper = np.asarray(upper_bounds, dtype=np.float64)
         self._read_variable_data()
+        self.greybox.finalize(self.x0)
+        self._n_algebraic = len(self.pyomo_constraints)
         self._hessian_maps: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
         self.build_breakdown = {"walk_s": walked - started, "compile_s": compiled - walked,
                                 "bounds_s": perf_counter() - compiled}
@@ -111,8 +124,8 @@ class PyomoNLP:
 
     @property
     def m(self) -> int:
-        """Number of constraint rows."""
-        return len(self.pyomo_constraints)
+        """Number of constraint rows (algebraic, then grey-box)."""
+        return len(self.pyomo_constraints) + self.greybox.n_rows
 
     @property
     def template_counts(self) -> dict[str, int]:
@@ -136,33 +149,66 @@ class PyomoNLP:
         return result
 
     def constraints(self, x: np.ndarray) -> np.ndarray:
-        """g(x), one entry per row of :attr:`pyomo_constraints`."""
-        return self._constraint_rows.values(x)
+        """g(x): the rows of :attr:`pyomo_constraints`, then the grey-box rows."""
+        if not self.greybox.n_rows:
+            return self._constraint_rows.values(x)
+        return np.concatenate([self._constraint_rows.values(x), self.greybox.values(x)])
 
     def jacobian_structure(self) -> tuple[np.ndarray, np.ndarray]:
         """(rows, cols) of the Jacobian non-zeros, fixed for the lifetime of the object."""
-        return self._constraint_rows.jacobian_rows, self._constraint_rows.jacobian_cols
+        if not self.greybox.n_rows:
+            return self._constraint_rows.jacobian_rows, self._constraint_rows.jacobian_cols
+        rows, cols = self.greybox.jacobian_structure()
+        return (np.concatenate([self._constraint_rows.jacobian_rows, rows]),
+                np.concatenate([self._constraint_rows.jacobian_cols, cols]))
 
     def jacobian(self, x: np.ndarray) -> np.ndarray:
         """Jacobian non-zeros of g at x, in :meth:`jacobian_structure` order."""
-        return self._constraint_rows.jacobian_values(x)
+        if not self.greybox.n_rows:
+            return self._constraint_rows.jacobian_values(x)
+        return np.concatenate([self._constraint_rows.jacobian_values(x), self.greybox.jacobian_values(x)])
 
     def hessian_structure(self) -> tuple[np.ndarray, np.ndarray]:
         """(rows, cols), rows >= cols, of the lower triangle of the Lagrangian Hessian."""
         rows, cols, _, _ = self._hessian_structure_maps()
         return rows, cols
 
-    def hessian(self, x: np.ndarray, lam: np.ndarray, obj_factor: float) -> np.ndarray:
-        """Lower-triangular non-zeros of ``obj_factor * Hess(s f) + sum_i lam_i Hess(g_i)``."""
+    def hessian(self, x: np.ndarray, lam: np.ndarray, obj_factor: float, curvature: bool = True) -> np.ndarray:
+        """Lower-triangular non-zeros of ``obj_factor * Hess(s f) + sum_i lam_i Hess(g_i)`` (without the
+        constraints' term if not ``curvature``: the Gauss-Newton Lagrangian Hessian of a least-squares f)."""
         rows, _, objective_map, constraint_map = self._hessian_structure_maps()
         nnz = rows.size
-        result = scatter_add(constraint_map,
-                             self._constraint_rows.hessian_entries(x, np.asarray(lam, dtype=float)),
-                             nnz)
+        lam = np.asarray(lam, dtype=float)
+        m_alg = self._n_algebraic
+        result = np.zeros(nnz)
+        if curvature:
+            result += scatter_add(constraint_map, self._constraint_rows.hessian_entries(x, lam[:m_alg]), nnz)
         if obj_factor != 0.0 and objective_map.size:
             weight = np.array([obj_factor * self.objective_sign])
             result += scatter_add(objective_map, self._objective_rows.hessian_entries(x, weight), nnz)
+        if curvature and self.greybox.n_rows:
+            result += scatter_add(self._greybox_hessian_map, self.greybox.hessian_values(x, lam[m_alg:]), nnz)
         return result
+
+    def objective_hessian_structure(self) -> tuple[np.ndarray, np.ndarray]:
+        """(rows, cols), rows >= cols, of the lower triangle of the objective's Hessian alone."""
+        if getattr(self, "_objective_hessian_maps", None) is None:
+            rows, cols = self._objective_rows.hessian_entry_structure()
+            n = max(self.n, 1)
+            unique_keys, position = np.unique(rows * n + cols, return_inverse=True)
+            self._objective_hessian_maps = (unique_keys // n, unique_keys % n, position)
+        rows, cols, _ = self._objective_hessian_maps
+        return rows, cols
+
+    def objective_hessian(self, x: np.ndarray, obj_factor: float) -> np.ndarray:
+        """Lower-triangular non-zeros of ``obj_factor * Hess(s f)`` (the constraints' curvature left out:
+        a Gauss-Newton Lagrangian Hessian when f is a least-squares misfit of constrained quantities)."""
+        rows, _ = self.objective_hessian_structure()
+        position = self._objective_hessian_maps[2]
+        if not position.size:
+            return np.zeros(rows.size)
+        weight = np.array([obj_factor * self.objective_sign])
+        return scatter_add(position, self._objective_rows.hessian_entries(x, weight), rows.size)
 
     # -- model <-> arrays --------------------------------------------------------------------------
     def refresh(self) -> None:
@@ -176,6 +222,7 @@ class PyomoNLP:
             if var.fixed:
                 raise InputError(f"variable {var.name} was fixed after the NLP was built",
                                  fix="build a new PyomoNLP after fixing or unfixing variables")
+        self.greybox.check_fixed()
         self._constraint_rows.refresh_parameters()
         self._objective_rows.refresh_parameters()
         for row, con in enumerate(self.pyomo_constraints):
@@ -183,6 +230,12 @@ class PyomoNLP:
             self.g_lower[row] = -np.inf if lower is None else lower
             self.g_upper[row] = np.inf if upper is None else upper
         self._read_variable_data()
+
+    def constraint_rows(self) -> dict[int, int]:
+        """``id(ConstraintData)`` -> NLP row of every algebraic constraint (built on first use)."""
+        if getattr(self, "_row_of", None) is None:
+            self._row_of = {id(con): row for row, con in enumerate(self.pyomo_constraints)}
+        return self._row_of
 
     def load_primal(self, x: np.ndarray) -> None:
         """Write x into the Pyomo variables."""
@@ -204,12 +257,16 @@ class PyomoNLP:
         if self._hessian_maps is None:
             objective_rows, objective_cols = self._objective_rows.hessian_entry_structure()
             constraint_rows, constraint_cols = self._constraint_rows.hessian_entry_structure()
+            greybox_rows, greybox_cols = self.greybox.hessian_structure()
             keys = np.concatenate([objective_rows * self.n + objective_cols,
-                                   constraint_rows * self.n + constraint_cols])
+                                   constraint_rows * self.n + constraint_cols,
+                                   greybox_rows * self.n + greybox_cols])
             unique_keys, position = np.unique(keys, return_inverse=True)
             n = max(self.n, 1)
+            n_obj, n_con = objective_rows.size, constraint_rows.size
             self._hessian_maps = (unique_keys // n, unique_keys % n,
-                                  position[:objective_rows.size], position[objective_rows.size:])
+                                  position[:n_obj], position[n_obj:n_obj + n_con])
+            self._greybox_hessian_map = position[n_obj + n_con:]
         return self._hessian_maps
 
 

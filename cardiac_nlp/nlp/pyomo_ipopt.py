@@ -170,6 +170,58 @@ class _ExactHessianCallbacks(_IpoptCallbacks):
         return self.nlp.hessian_structure()
 
 
+class _GaussNewtonCallbacks(_IpoptCallbacks):
+    """:class:`_IpoptCallbacks` plus the objective's Hessian as the Lagrangian Hessian (no constraint
+    curvature): for a least-squares objective on constrained quantities its reduced Hessian is the
+    Gauss-Newton matrix of the reduced problem."""
+
+    def hessian(self, x, lagrange, obj_factor):
+        started = perf_counter()
+        try:
+            with np.errstate(all="ignore"):
+                return self.nlp.objective_hessian(x, obj_factor)
+        finally:
+            self._tally("hessian", started)
+
+    def hessianstructure(self):
+        return self.nlp.objective_hessian_structure()
+
+
+class _HybridHessianCallbacks(_ExactHessianCallbacks):
+    """Gauss-Newton Hessian (:class:`_GaussNewtonCallbacks`) until the objective stagnates, the exact one
+    after: the Gauss-Newton steps keep the reduced Hessian positive definite far from the solution (no
+    inertia correction), the exact ones converge quadratically near it.  The switch happens after an
+    accepted full step (alpha_pr = 1) that changed the objective by less than ``switch_tol`` relatively;
+    ``switched_at`` records the iteration."""
+
+    def __init__(self, nlp: PyomoNLP, record_history: bool, switch_tol: float = 1e-3):
+        super().__init__(nlp, record_history)
+        self.switch_tol = float(switch_tol)
+        self.switched_at: int | None = None
+        self._last_objective: float | None = None
+
+    def hessian(self, x, lagrange, obj_factor):
+        started = perf_counter()
+        try:
+            with np.errstate(all="ignore"):
+                return self.nlp.hessian(x, lagrange, obj_factor, curvature=self.switched_at is not None)
+        finally:
+            self._tally("hessian", started)
+
+    def intermediate(self, alg_mod, iter_count, obj_value, inf_pr, inf_du, mu, d_norm,
+                     regularization_size, alpha_du, alpha_pr, ls_trials):
+        last, self._last_objective = self._last_objective, float(obj_value)
+        if (self.switched_at is None and last is not None and alpha_pr == 1.0
+                and abs(obj_value - last) <= self.switch_tol * max(abs(obj_value), 1e-300)):
+            self.switched_at = int(iter_count)
+        return super().intermediate(alg_mod, iter_count, obj_value, inf_pr, inf_du, mu, d_norm,
+                                    regularization_size, alpha_du, alpha_pr, ls_trials)
+
+
+#: Lagrangian Hessians of :func:`solve_pyomo`
+HESSIANS = ("exact", "gauss-newton", "hybrid", "limited-memory")
+
+
 def solve_pyomo(model, options: Mapping[str, Any] | None = None, *, hessian: str = "exact",
                 tee: bool = False, max_iter: int = 3000, history: bool = True,
                 warm_start: BridgeResult | Mapping[str, np.ndarray] | None = None,
@@ -185,7 +237,9 @@ def solve_pyomo(model, options: Mapping[str, Any] | None = None, *, hessian: str
         IPOPT options, passed verbatim (e.g. ``{"tol": 1e-10, **MUMPS_FE_OPTIONS}``); they win over
         the defaults below.
     hessian:
-        ``"exact"`` (template Hessian) or ``"limited-memory"`` (IPOPT's L-BFGS; no Hessian callback).
+        ``"exact"`` (template and grey-box Hessians), ``"gauss-newton"`` (the objective's Hessian alone,
+        without the constraints' curvature), ``"hybrid"`` (Gauss-Newton until the objective stagnates, then
+        exact) or ``"limited-memory"`` (IPOPT's L-BFGS; no Hessian callback).
     tee:
         print IPOPT's log (``print_level`` 5) instead of nothing.
     max_iter:
@@ -205,9 +259,8 @@ def solve_pyomo(model, options: Mapping[str, Any] | None = None, *, hessian: str
         build the ``PyomoNLP`` with CasADi-JIT-compiled kernels (ignored for a prebuilt one).
     """
     started = perf_counter()
-    if hessian not in ("exact", "limited-memory"):
-        raise InputError(f"unknown hessian mode {hessian!r}", field="hessian",
-                         fix="use 'exact' or 'limited-memory'")
+    if hessian not in HESSIANS:
+        raise InputError(f"unknown hessian mode {hessian!r}", field="hessian", fix=f"use {', '.join(HESSIANS)}")
     if isinstance(model, PyomoNLP):
         nlp = model
         nlp.refresh()
@@ -219,7 +272,8 @@ def solve_pyomo(model, options: Mapping[str, Any] | None = None, *, hessian: str
         raise InputError("the model has no free variable in an active constraint or objective",
                          fix="unfix variables or activate components")
 
-    callbacks_type = _ExactHessianCallbacks if hessian == "exact" else _IpoptCallbacks
+    callbacks_type = {"exact": _ExactHessianCallbacks, "gauss-newton": _GaussNewtonCallbacks,
+                      "hybrid": _HybridHessianCallbacks, "limited-memory": _IpoptCallbacks}[hessian]
     callbacks = callbacks_type(nlp, history)
     problem = cyipopt.Problem(n=nlp.n, m=nlp.m, problem_obj=callbacks,
                               lb=_ipopt_bounds(nlp.x_lower),
@@ -255,12 +309,15 @@ def solve_pyomo(model, options: Mapping[str, Any] | None = None, *, hessian: str
     if isinstance(status_msg, bytes):
         status_msg = status_msg.decode()
     status = int(info["status"])
+    counts = dict(callbacks.counts)
+    if isinstance(callbacks, _HybridHessianCallbacks):  # iteration of the switch to the exact Hessian
+        counts["exact_hessian_from"] = -1 if callbacks.switched_at is None else callbacks.switched_at
     return BridgeResult(
         status=status, status_msg=status_msg, success=status in SUCCESS_STATUSES,
         iterations=callbacks.iterations,
         objective=s * float(info["obj_val"]) if nlp.objective_component is not None else 0.0,
         wall_s=perf_counter() - started, ipopt_s=ipopt_s, build_s=build_s,
-        counts=dict(callbacks.counts), callback_s=dict(callbacks.seconds), history=callbacks.history,
+        counts=counts, callback_s=dict(callbacks.seconds), history=callbacks.history,
         x=np.asarray(x, dtype=float), constraint_values=np.asarray(info["g"], dtype=float),
         duals=duals, z_lower=z_lower, z_upper=z_upper,
         mult_g=np.asarray(info["mult_g"], dtype=float), nlp=nlp)
@@ -302,4 +359,4 @@ def _load_suffixes(nlp: PyomoNLP, duals: np.ndarray, z_lower: np.ndarray,
             suffix.update(zip(components, values.tolist()))
 
 
-__all__ = ["solve_pyomo", "BridgeResult", "MUMPS_FE_OPTIONS", "SUCCESS_STATUSES"]
+__all__ = ["solve_pyomo", "BridgeResult", "MUMPS_FE_OPTIONS", "SUCCESS_STATUSES", "HESSIANS"]

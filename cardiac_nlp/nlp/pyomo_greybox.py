@@ -1,0 +1,268 @@
+"""Pyomo grey-box blocks in the bridge's NLP: rows whose values and derivatives come from Python callbacks.
+
+A Pyomo ``ExternalGreyBoxBlock`` (``pyomo.contrib.pynumero.interfaces.external_grey_box``) holds an
+``ExternalGreyBoxModel`` with inputs u (Pyomo variables), equality rows c(u) = 0 and outputs y = h(u).
+PyNumero serves such blocks to its own IPOPT interface through the AMPL solver library; here
+:class:`GreyBoxRows` serves them to :class:`~cardiac_nlp.nlp.pyomo_bridge.PyomoNLP` instead, beside the
+template-compiled algebraic rows.  Each block contributes, in this order,
+
+    c(u)      = 0        (``evaluate_equality_constraints``; Jacobian ``evaluate_jacobian_equality_constraints``)
+    h(u) - y  = 0        (``evaluate_outputs``; Jacobian ``evaluate_jacobian_outputs`` and -1 on y)
+
+-- PyNumero's orientation, so a row's dual follows the bridge's convention ``grad f = sum_i dual_i grad
+body_i`` with body c(u) or h(u) - y.  The Lagrangian Hessian is ``evaluate_hessian_equality_constraints``
++ ``evaluate_hessian_outputs`` after ``set_equality_constraint_multipliers`` /
+``set_output_constraint_multipliers`` (lower triangles over the inputs); a model may instead offer
+``evaluate_hessian_lagrangian()`` returning their sum from one evaluation, which is then used.
+
+Structures come from the model's optional ``jacobian_structure()`` (``((eq_rows, eq_cols), (out_rows,
+out_cols))`` over the inputs) and ``hessian_structure()`` (``(rows, cols)``, lower triangle) or else from one
+evaluation at the start point (Hessian with unit multipliers), and must stay fixed: later matrices with the
+same (row, col) arrays are used as they are, others are mapped entry by entry into the structure (an entry
+outside it is an error).  Fixed input variables are constants: their values are passed to the model and
+their columns dropped.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+from cardiac_nlp.errors import InputError
+
+
+def greybox_block_type():
+    """Pyomo's ``ExternalGreyBoxBlock`` class."""
+    from pyomo.contrib.pynumero.interfaces.external_grey_box import ExternalGreyBoxBlock
+
+    return ExternalGreyBoxBlock
+
+
+def _coo(matrix, shape) -> sp.coo_matrix:
+    if matrix is None:
+        return sp.coo_matrix(shape)
+    m = matrix if isinstance(matrix, sp.coo_matrix) else sp.coo_matrix(matrix)
+    if m.shape != shape:
+        raise InputError(f"grey-box matrix has shape {m.shape}, expected {shape}", field="ExternalGreyBoxModel",
+                         fix="return matrices over (rows, inputs) of the model")
+    return m
+
+
+def _pattern(rows_cols, shape) -> sp.coo_matrix:
+    rows, cols = (np.asarray(a, np.int64) for a in rows_cols)
+    return sp.coo_matrix((np.zeros(rows.size), (rows, cols)), shape=shape)
+
+
+class _FixedStructure:
+    """Maps the entries of a model's COO matrices onto the structure seen at the start."""
+
+    def __init__(self, matrix: sp.coo_matrix):
+        self.row = np.asarray(matrix.row).copy()
+        self.col = np.asarray(matrix.col).copy()
+        self._ncols = matrix.shape[1]
+        keys = self.row.astype(np.int64) * self._ncols + self.col
+        self._sorted = np.argsort(keys, kind="stable")
+        self._keys = keys[self._sorted]
+
+    def data(self, matrix: sp.coo_matrix) -> np.ndarray:
+        """``matrix``'s values in start-structure order (duplicates summed)."""
+        if matrix.row is self.row or (matrix.row.shape == self.row.shape and np.array_equal(matrix.row, self.row)
+                                      and np.array_equal(matrix.col, self.col)):
+            return np.asarray(matrix.data, float)
+        keys = matrix.row.astype(np.int64) * self._ncols + matrix.col
+        pos = np.searchsorted(self._keys, keys)
+        pos = np.minimum(pos, self._keys.size - 1)
+        if keys.size and (self._keys.size == 0 or np.any(self._keys[pos] != keys)):
+            raise InputError("a grey-box model changed its sparsity structure", field="ExternalGreyBoxModel",
+                             fix="return every structurally non-zero entry (zeros included) at every call")
+        out = np.zeros(self.row.size)
+        np.add.at(out, self._sorted[pos], np.asarray(matrix.data, float))
+        return out
+
+
+@dataclass
+class _Block:
+    block: object
+    model: object
+    inputs: list  # VarData
+    outputs: list  # VarData
+    input_cols: np.ndarray  # NLP column per input, -1 if fixed
+    output_cols: np.ndarray
+    row0: int  # first NLP row of the block
+    n_eq: int
+    n_out: int
+    fixed_values: np.ndarray | None = None  # current values of the fixed inputs
+    jac_eq: _FixedStructure | None = None
+    jac_out: _FixedStructure | None = None
+    hess: list | None = None  # [(_FixedStructure, kind)] kind: "lagrangian" | "eq" | "out"
+
+
+class GreyBoxRows:
+    """The rows of all active grey-box blocks of a model (see the module docstring).
+
+    ``blocks``: the ``ExternalGreyBoxBlockData`` s; ``variable_index``: the bridge's
+    :class:`~cardiac_nlp.nlp.pyomo_templates.VariableIndex` (their inputs and outputs get columns);
+    ``row0``: NLP row of the first grey-box row.  :meth:`finalize` (after every column is known) takes the
+    structures at the start point.
+    """
+
+    def __init__(self, blocks, variable_index, row0: int):
+        self.blocks: list[_Block] = []
+        row = row0
+        for blk in blocks:
+            model = blk.get_external_model()
+            if model is None:
+                continue
+            inputs = list(blk.inputs.values())
+            outputs = list(blk.outputs.values()) if blk.outputs is not None else []
+            if any(v.fixed for v in outputs):
+                raise InputError(f"an output of the grey-box block {blk.name} is fixed", field=blk.name,
+                                 fix="constrain outputs with constraints, not by fixing them")
+            in_cols = np.array([-1 if v.fixed else variable_index.column(v) for v in inputs], dtype=np.int64)
+            out_cols = np.array([variable_index.column(v) for v in outputs], dtype=np.int64)
+            n_eq, n_out = model.n_equality_constraints(), model.n_outputs()
+            self.blocks.append(_Block(blk, model, inputs, outputs, in_cols, out_cols, row, n_eq, n_out))
+            row += n_eq + n_out
+        self.row0 = row0
+        self.n_rows = row - row0
+        self._jac_rows = self._jac_cols = None
+        self._hess_rows = self._hess_cols = None
+
+    # -- structures --------------------------------------------------------------------------------
+    def finalize(self, x0: np.ndarray) -> None:
+        """Take the Jacobian and Hessian structures at the start point ``x0``."""
+        jr, jc, hr, hc = [], [], [], []
+        self.read_fixed_values()
+        for b in self.blocks:
+            self._set_inputs(b, x0)
+            n_in = len(b.inputs)
+            keep_col = b.input_cols >= 0
+            declared = b.model.jacobian_structure() if hasattr(b.model, "jacobian_structure") else None
+            if b.n_eq:
+                J = (_pattern(declared[0], (b.n_eq, n_in)) if declared is not None
+                     else _coo(b.model.evaluate_jacobian_equality_constraints(), (b.n_eq, n_in)))
+                b.jac_eq = _FixedStructure(J)
+                k = keep_col[b.jac_eq.col]
+                jr.append(b.row0 + b.jac_eq.row[k])
+                jc.append(b.input_cols[b.jac_eq.col[k]])
+            if b.n_out:
+                J = (_pattern(declared[1], (b.n_out, n_in)) if declared is not None
+                     else _coo(b.model.evaluate_jacobian_outputs(), (b.n_out, n_in)))
+                b.jac_out = _FixedStructure(J)
+                k = keep_col[b.jac_out.col]
+                jr.append(b.row0 + b.n_eq + b.jac_out.row[k])
+                jc.append(b.input_cols[b.jac_out.col[k]])
+                jr.append(b.row0 + b.n_eq + np.arange(b.n_out))
+                jc.append(b.output_cols)
+            b.hess = []
+            if hasattr(b.model, "hessian_structure") and hasattr(b.model, "evaluate_hessian_lagrangian"):
+                hessians = [("lagrangian", _pattern(b.model.hessian_structure(), (n_in, n_in)))]
+            else:
+                hessians = self._hessians(b, np.ones(b.n_eq), np.ones(b.n_out))
+            for kind, H in hessians:
+                st = _FixedStructure(_coo(H, (n_in, n_in)))
+                b.hess.append((st, kind))
+                k = keep_col[st.row] & keep_col[st.col]
+                r, c = b.input_cols[st.row[k]], b.input_cols[st.col[k]]
+                hr.append(np.maximum(r, c))
+                hc.append(np.minimum(r, c))
+        empty = np.zeros(0, dtype=np.int64)
+        self._jac_rows = np.concatenate(jr) if jr else empty
+        self._jac_cols = np.concatenate(jc) if jc else empty
+        self._hess_rows = np.concatenate(hr) if hr else empty
+        self._hess_cols = np.concatenate(hc) if hc else empty
+
+    def jacobian_structure(self) -> tuple[np.ndarray, np.ndarray]:
+        return self._jac_rows, self._jac_cols
+
+    def hessian_structure(self) -> tuple[np.ndarray, np.ndarray]:
+        """(rows, cols) with rows >= cols of every Hessian entry (duplicates allowed)."""
+        return self._hess_rows, self._hess_cols
+
+    # -- evaluation --------------------------------------------------------------------------------
+    def read_fixed_values(self) -> None:
+        """Re-read the values of the fixed inputs (at the start and on the bridge's refresh)."""
+        for b in self.blocks:
+            fixed = np.flatnonzero(b.input_cols < 0)
+            b.fixed_values = (fixed, np.array([b.inputs[i].value for i in fixed.tolist()], float))
+
+    def _set_inputs(self, b: _Block, x: np.ndarray) -> None:
+        cols = b.input_cols
+        values = x[np.maximum(cols, 0)]
+        fixed, fixed_values = b.fixed_values
+        values[fixed] = fixed_values
+        b.model.set_input_values(values)
+
+    def _hessians(self, b: _Block, lam_eq: np.ndarray, lam_out: np.ndarray):
+        if b.n_eq:
+            b.model.set_equality_constraint_multipliers(lam_eq)
+        if b.n_out:
+            b.model.set_output_constraint_multipliers(lam_out)
+        if hasattr(b.model, "evaluate_hessian_lagrangian"):
+            return [("lagrangian", b.model.evaluate_hessian_lagrangian())]
+        out = []
+        if b.n_eq and hasattr(b.model, "evaluate_hessian_equality_constraints"):
+            out.append(("eq", b.model.evaluate_hessian_equality_constraints()))
+        if b.n_out and hasattr(b.model, "evaluate_hessian_outputs"):
+            out.append(("out", b.model.evaluate_hessian_outputs()))
+        return out
+
+    def values(self, x: np.ndarray) -> np.ndarray:
+        out = np.empty(self.n_rows)
+        for b in self.blocks:
+            self._set_inputs(b, x)
+            r = b.row0 - self.row0
+            if b.n_eq:
+                out[r:r + b.n_eq] = b.model.evaluate_equality_constraints()
+            if b.n_out:
+                out[r + b.n_eq:r + b.n_eq + b.n_out] = b.model.evaluate_outputs() - x[b.output_cols]
+        return out
+
+    def jacobian_values(self, x: np.ndarray) -> np.ndarray:
+        parts = []
+        for b in self.blocks:
+            self._set_inputs(b, x)
+            keep_col = b.input_cols >= 0
+            if b.n_eq:
+                J = _coo(b.model.evaluate_jacobian_equality_constraints(), (b.n_eq, len(b.inputs)))
+                parts.append(b.jac_eq.data(J)[keep_col[b.jac_eq.col]])
+            if b.n_out:
+                J = _coo(b.model.evaluate_jacobian_outputs(), (b.n_out, len(b.inputs)))
+                parts.append(b.jac_out.data(J)[keep_col[b.jac_out.col]])
+                parts.append(-np.ones(b.n_out))
+        return np.concatenate(parts) if parts else np.zeros(0)
+
+    def hessian_values(self, x: np.ndarray, lam: np.ndarray) -> np.ndarray:
+        """Values in :meth:`hessian_structure` order for the multipliers ``lam`` of the grey-box rows."""
+        parts = []
+        for b in self.blocks:
+            self._set_inputs(b, x)
+            r = b.row0 - self.row0
+            lam_eq = np.asarray(lam[r:r + b.n_eq], float)
+            lam_out = np.asarray(lam[r + b.n_eq:r + b.n_eq + b.n_out], float)
+            keep_col = b.input_cols >= 0
+            for (st, kind), (_, H) in zip(b.hess, self._hessians(b, lam_eq, lam_out)):
+                H = _coo(H, (len(b.inputs), len(b.inputs)))
+                parts.append(st.data(H)[keep_col[st.row] & keep_col[st.col]])
+        return np.concatenate(parts) if parts else np.zeros(0)
+
+    # -- solution ----------------------------------------------------------------------------------
+    def block_rows(self, block) -> tuple[slice, slice]:
+        """(equality rows, output rows) of ``block`` as slices of the NLP's rows."""
+        for b in self.blocks:
+            if b.block is block:
+                return slice(b.row0, b.row0 + b.n_eq), slice(b.row0 + b.n_eq, b.row0 + b.n_eq + b.n_out)
+        raise KeyError(block.name)
+
+    def check_fixed(self) -> None:
+        """Raise if an input was fixed or unfixed after the structures were taken; re-read fixed values."""
+        for b in self.blocks:
+            now = np.array([v.fixed for v in b.inputs], bool)
+            if not np.array_equal(now, b.input_cols < 0):
+                raise InputError(f"an input of the grey-box block {b.block.name} was fixed or unfixed",
+                                 fix="build a new PyomoNLP after fixing or unfixing variables")
+        self.read_fixed_values()
+
+
+__all__ = ["GreyBoxRows", "greybox_block_type"]
