@@ -121,10 +121,10 @@ def test_fibre_frame_rotation_of_the_active_strain_law():
 
 
 # ------------------------------------------------------------------------------------------ model structure
-def test_full_space_model_is_a_concrete_model_with_the_expected_equalities():
+def test_lifted_full_space_model_is_a_concrete_model_with_the_expected_equalities():
     problem = _synthetic_problem("fe", "ho", HO_TRUE, modes=("FS", "NS"), gauss=2, quadrature_degree=2)
     model = problem.model
-    nlp = sfs.build_full_space(problem, HO_START)
+    nlp = sfs.build_full_space(problem, HO_START, formulation="lifted")
     m = nlp.model
     assert isinstance(m, pyo.ConcreteModel)
     from pyomo.core.base.block import BlockData
@@ -150,6 +150,58 @@ def test_full_space_model_is_a_concrete_model_with_the_expected_equalities():
     assert bridge.template_counts["constraint_templates"] < 30  # a handful of templates for all points
     assert np.allclose(nlp.forces()["FS"], model.forces("FS", problem.points["FS"][0], HO_START).force,
                        rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("copies", [False, True])
+def test_greybox_full_space_has_states_and_parameters_only(copies):
+    from cardiac_nlp.nlp.pyomo_bridge import PyomoNLP
+
+    problem = _synthetic_problem("fe", "ho", HO_TRUE, modes=("FS", "NS"), gauss=2, quadrature_degree=2)
+    model = problem.model
+    nlp = sfs.build_full_space(problem, HO_START, parameter_copies=copies)
+    pb, _ = model.problem("FS")
+    n_states = 4
+    copies_n = 8 * n_states if copies else 0
+    assert nlp.counts["equilibrium"] == n_states * pb.n_free
+    assert nlp.counts.get("copies", 0) == copies_n
+    bridge = PyomoNLP(nlp.model)
+    # variables: parameters (+ copies), the states' free dofs, one reaction per state
+    assert bridge.n == 8 + copies_n + n_states * (pb.n_free + 1)
+    assert bridge.m == copies_n + n_states * (pb.n_free + 1)
+    # the forward solutions make the start feasible: the kernel-served rows are MechanicsProblem.residual
+    assert np.abs(bridge.constraints(bridge.x0) - bridge.g_lower).max() < 1e-9
+    assert np.allclose(nlp.forces()["FS"], model.forces("FS", problem.points["FS"][0], HO_START).force,
+                       rtol=1e-9, atol=1e-12)
+
+
+def test_greybox_bridge_derivatives_match_finite_differences():
+    """Jacobian and Lagrangian Hessian that the bridge gives IPOPT (kernel-served rows + algebraic rows)."""
+    from cardiac_nlp.nlp.pyomo_bridge import PyomoNLP
+
+    problem = _synthetic_problem("fe", "ho-ti", HO_TRUE[:4], modes=("FS", "NS"), gauss=2, quadrature_degree=2)
+    nlp = sfs.build_full_space(problem, HO_START[:4], parameter_copies=True)
+    bridge = PyomoNLP(nlp.model)
+    rng = np.random.default_rng(2)
+    x = bridge.x0 + 1e-3 * rng.standard_normal(bridge.n) * np.maximum(np.abs(bridge.x0), 1e-2)
+    d = rng.standard_normal(bridge.n)
+    lam = rng.standard_normal(bridge.m)
+    import scipy.sparse as sp
+
+    rows, cols = bridge.jacobian_structure()
+    J = sp.csr_matrix((bridge.jacobian(x), (rows, cols)), shape=(bridge.m, bridge.n))
+    h = 1e-6
+    fd = (bridge.constraints(x + h * d) - bridge.constraints(x - h * d)) / (2 * h)
+    assert np.abs(fd - J @ d).max() <= 1e-6 * np.abs(J @ d).max()
+    hr, hc = bridge.hessian_structure()
+    L = sp.coo_matrix((bridge.hessian(x, lam, 0.0), (hr, hc)), shape=(bridge.n, bridge.n)).tocsr()
+    H = L + sp.tril(L, -1).T
+
+    def lagrangian_gradient(y):
+        Jy = sp.csr_matrix((bridge.jacobian(y), (rows, cols)), shape=(bridge.m, bridge.n))
+        return Jy.T @ lam
+
+    fd = (lagrangian_gradient(x + h * d) - lagrangian_gradient(x - h * d)) / (2 * h)
+    assert np.abs(fd - H @ d).max() <= 1e-5 * np.abs(H @ d).max()
 
 
 def test_homogeneous_full_space_has_only_parameters_and_matches_the_reduced_optimum():
@@ -179,7 +231,19 @@ def test_fe_full_and_reduced_reach_the_same_optimum(fe_ti_fits):
     assert full.success and reduced.success, (full.message, reduced.message)
     assert _rel(full.x, reduced.x) < 1e-4
     assert abs(full.objective - reduced.objective) <= 1e-6 * reduced.objective
-    assert full.counts["n_variables"] > 100 * reduced.counts["n_variables"]
+    # the grey-box NLP: parameters, the states' free dofs and one reaction per state
+    problem = full.nlp.problem
+    n_states = sum(problem.points[m][0].size for m in problem.modes)
+    n_free = problem.model.problem("FS")[0].n_free
+    assert full.counts["n_variables"] == 4 + n_states * (n_free + 1)
+
+
+def test_greybox_and_lifted_formulations_reach_the_same_optimum(fe_ti_problem, fe_ti_fits):
+    full, _ = fe_ti_fits
+    lifted = sfs.fit_full_space(fe_ti_problem, HO_START[:4], formulation="lifted", options={"tol": 1e-10})
+    assert lifted.success and lifted.counts["n_variables"] > 10 * full.counts["n_variables"]
+    assert _rel(full.x, lifted.x) < 1e-6
+    assert abs(full.objective - lifted.objective) <= 1e-8 * lifted.objective
 
 
 def test_forward_residual_at_the_full_space_states(fe_ti_fits):
@@ -228,18 +292,23 @@ def small_lv():
     return lv.make_lv_problem(resolution=(3, 6, 1))
 
 
-def test_lv_full_space_model_reproduces_the_mechanics_residual(small_lv):
+@pytest.mark.parametrize("formulation", ["greybox", "lifted"])
+def test_lv_full_space_model_reproduces_the_mechanics_residual(small_lv, formulation):
     from cardiac_nlp.experiments.lv import contraction_fullspace as lvf
     from cardiac_nlp.nlp.pyomo_bridge import PyomoNLP
 
-    nlp = lvf.build_full_space(small_lv, 0.03)
+    nlp = lvf.build_full_space(small_lv, 0.03, formulation=formulation)
     c = nlp.counts
     pb = small_lv.mechanics
     assert c["equilibrium"] == pb.n_free
-    assert c["points"] == pb.cq.dx.size and c["n_aux"] < 15
-    assert _equality_rows(nlp.model) == c["equality_constraints"]
     bridge = PyomoNLP(nlp.model)
-    assert bridge.m == c["equality_constraints"] and bridge.n == c["variables"]
+    if formulation == "lifted":
+        assert c["points"] == pb.cq.dx.size and c["n_aux"] < 15
+        assert _equality_rows(nlp.model) == c["equality_constraints"]
+        assert bridge.m == c["equality_constraints"] and bridge.n == c["variables"]
+    else:  # gamma, the free dofs, V and the strains
+        n_eps = small_lv.eps_obs.size
+        assert bridge.n == small_lv.n_gamma + pb.n_free + 1 + n_eps and bridge.m == pb.n_free + 1 + n_eps
     # the start is the forward solution at gamma = 0.03: every row (equilibrium with pressure, springs,
     # rotated constitutive templates, volume, strains) is satisfied
     assert np.abs(bridge.constraints(bridge.x0) - bridge.g_lower).max() < 1e-9

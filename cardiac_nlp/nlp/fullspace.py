@@ -10,34 +10,25 @@ the controls and the discretised equilibrium equations are equality constraints:
 
 and IPOPT converges states and controls together (one KKT factorisation per iteration).
 
-:class:`StateBuilder` turns one :class:`~cardiac_nlp.mechanics.problem.MechanicsProblem` into Pyomo blocks
-(:meth:`StateBuilder.add_state`, one block per load state; the sparse operators are built once per
-problem and shared by its states).  The residual is *lifted*: per quadrature point q the deformation
-gradient, the point pressure, the law's internal quantities and the stress are variables with one defining
-equation each (the nonlinear ones from :class:`~cardiac_nlp.nlp.lifting.LiftedPointLaw`):
+Two formulations of the state blocks, with the same interface (``add_state(block, key, inputs, w0,
+fields)`` -> a block with ``reaction(e)``, ``linear_observation(name, B, offset)``, ``cavity_volume(vol)``,
+``state_vector()``, ``equilibrium_duals(result)``):
 
-* ``F~_q = (I + sum_a u_a (x) dN_a(X_q)) Q_q^T``   linear (9 per point; Q_q = [f; s; n] the fibre frame,
-  omitted when the fibres are the coordinate axes)
-* ``p_q = sum_b N_b(X_q) p_b``, ``m_q = sum_b N_b(X_q) m_b`` for P1 control fields   linear
-* ``aux_q = a(F~_q, p_q, m_q)``, ``P~_q = P(F~_q, p_q, m_q; aux_q)``, ``Jm1_q = det F~_q - 1``  nonlinear,
-  the same few templates at every point: the law is frame-indifferent, P(F; f, s, n) = P~(F Q^T; e) Q, so
-  the axis-aligned law is lifted once for all points;
-* follower pressure: per facet point x_,1 and x_,2 (linear) and n da = x_,1 x x_,2 (bilinear);
-* ``R = Bu (I (x) Q^T) vec(P~) + Bp Jm1 + p Bnda nda + k S w``  on the free dofs: the equilibrium rows,
-  exactly ``MechanicsProblem.residual(w)``.
+* ``"greybox"`` (:class:`StateBuilder`, :mod:`cardiac_nlp.nlp.greybox_states`, the default): the variables
+  are the states and the controls only; the equilibrium rows of all states of one mechanics problem are one
+  Pyomo grey-box block whose residual, Jacobian and Lagrangian Hessian come from the forward solver's
+  compiled element kernels (:class:`~cardiac_nlp.mechanics.state_batch.StateBatch`);
+* ``"lifted"`` (:class:`LiftedStateBuilder`, :mod:`cardiac_nlp.nlp.lifted_states`): the residual written out
+  in algebraic Pyomo constraints with F, p and the stress lifted at every quadrature point -- about 14 times
+  more variables, kept as the independent cross-check.
 
-Dirichlet dofs are variables fixed at the prescribed values (constants for the bridge).  The states start at
-the forward solutions given by the caller, the lifted variables at their definitions there, so IPOPT starts
-feasible.  Observations of a state (:class:`StateBlock`): :meth:`~StateBlock.reaction` (e . R_full, the
-consistent reaction of constrained dofs), :meth:`~StateBlock.linear_observation` (B w + offset, e.g.
-segment strains) and :meth:`~StateBlock.cavity_volume` (thesis eq. 3.13, cubic in u).
-
-:class:`FullSpaceNLP` is the built model (controls, states, counts) and :func:`solve_full_space` solves it
-through the Pyomo-IPOPT bridge into a :class:`~cardiac_nlp.nlp.result.FitResult`.  With the AMPL dual
-convention ``grad f = sum_i dual_i grad g_i`` (:mod:`cardiac_nlp.nlp.pyomo_ipopt`) and the equilibrium
-written ``R_F(w) == 0``, the duals of a state's equilibrium rows solve K_FF^T y = dJ/dw_F: they *are* the
-reduced path's adjoint states (same sign, no scaling).  A compiled NLP is re-solved without rebuilding
-(new data in mutable Params, new start, warm start from a previous result).
+:func:`state_builder` picks one by name.  :class:`FullSpaceNLP` is the built model (controls, states, counts;
+it attaches the grey-box blocks of its states) and :func:`solve_full_space` solves it through the Pyomo-IPOPT
+bridge into a :class:`~cardiac_nlp.nlp.result.FitResult`.  With the AMPL dual convention
+``grad f = sum_i dual_i grad g_i`` (:mod:`cardiac_nlp.nlp.pyomo_ipopt`) and the equilibrium written
+``R_F(w) == 0``, the duals of a state's equilibrium rows solve K_FF^T y = dJ/dw_F: they *are* the reduced
+path's adjoint states (same sign, no scaling).  A compiled NLP is re-solved without rebuilding (new data in
+mutable Params, new start, warm start from a previous result).
 """
 from __future__ import annotations
 
@@ -48,16 +39,13 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 import pyomo.environ as pyo
-import scipy.sparse as sp
 from pyomo.common.gc_manager import PauseGC
-from pyomo.core.expr.numeric_expr import LinearExpression
 
 from ..errors import InputError
-from ..fem.geometry import FacetQuadrature
-from ..mechanics import forms
 from ..mechanics.problem import MechanicsProblem
 from .controls import Controls
-from .lifting import LiftedPointLaw, lifted_stress_law
+from .greybox_states import StateBlock, StateBuilder
+from .lifted_states import LiftedStateBlock, LiftedStateBuilder
 from .result import FitResult
 
 #: IPOPT defaults of full-space fits (overridden by ``options``); ``obj_scaling_factor`` = 1 / f(x0) is
@@ -66,406 +54,28 @@ from .result import FitResult
 #: (``scripts/solver_options_study.py``).
 FULL_SPACE_IPOPT_DEFAULTS: dict[str, Any] = {"tol": 1e-8, "mu_strategy": "adaptive"}
 
+#: state-block formulations of :func:`state_builder`
+FORMULATIONS = ("greybox", "lifted")
 
-# --------------------------------------------------------------------------------------------------
-# Pyomo helpers
-# --------------------------------------------------------------------------------------------------
-def linear(coefs: Sequence[float], variables: Sequence, constant: float = 0.0):
-    """A Pyomo ``LinearExpression`` built directly (no operator overloading)."""
-    return LinearExpression(constant=constant, linear_coefs=list(coefs), linear_vars=list(variables))
-
-
-def csr_rows(M: sp.csr_matrix) -> list[tuple[list, list]]:
-    """(coefficients, columns) lists of every row of a CSR matrix."""
-    M = sp.csr_matrix(M)
-    data, indices, indptr = M.data.tolist(), M.indices.tolist(), M.indptr.tolist()
-    return [(data[indptr[r]:indptr[r + 1]], indices[indptr[r]:indptr[r + 1]]) for r in range(M.shape[0])]
+#: MUMPS settings per formulation (``mumps_defaults``; measured by ``scripts/solver_options_study.py``):
+#: the grey-box KKT (per state [[H, K^T], [K, 0]] with dense control columns) factorises ~6x faster with
+#: the weighted-matching permutation (2x2 pivots preselected) than without; the lifted KKT the other way round.
+FORMULATION_MUMPS_OPTIONS: dict[str, dict[str, int]] = {
+    "greybox": {"mumps_pivot_order": 0, "mumps_permuting_scaling": 7},
+    "lifted": {"mumps_pivot_order": 0, "mumps_permuting_scaling": 0},
+}
 
 
-def _var_list(blk, name: str, values) -> list:
-    values = np.asarray(values, float).reshape(-1)
-    setattr(blk, name, pyo.Var(range(values.size), initialize=dict(enumerate(values.tolist()))))
-    comp = getattr(blk, name)
-    return [comp[i] for i in range(values.size)]
-
-
-def _definitions(blk, name: str, lhs: Sequence, rows: list, rhs_vars: Sequence, const) -> int:
-    """Linear rows lhs_r - sum_c M_rc rhs_c == const_r as one indexed constraint; returns the row count."""
-    const = np.broadcast_to(np.asarray(const, float), (len(rows),))
-    exprs = [linear([1.0] + [-c for c in coefs], [lhs[r]] + [rhs_vars[j] for j in cols]) == float(const[r])
-             for r, (coefs, cols) in enumerate(rows)]
-    setattr(blk, name, pyo.Constraint(range(len(exprs)), rule=lambda b, r: exprs[r]))
-    return len(exprs)
-
-
-# --------------------------------------------------------------------------------------------------
-# Sparse operators of a mechanics problem
-# --------------------------------------------------------------------------------------------------
-def _rotation_blocks(fib: np.ndarray) -> sp.csr_matrix:
-    """T = blockdiag_q(T_q), vec(F Q_q^T) = T_q vec(F) (row-major 3x3), Q_q rows (f, s, n) of point q."""
-    n = fib.shape[0]
-    Q = fib.reshape(n, 3, 3)
-    i = np.arange(3)
-    rows = 9 * np.arange(n)[:, None, None, None] + 3 * i[None, :, None, None] + i[None, None, :, None]
-    cols = 9 * np.arange(n)[:, None, None, None] + 3 * i[None, :, None, None] + i[None, None, None, :]
-    vals = np.broadcast_to(Q[:, None, :, :], (n, 3, 3, 3))
-    return sp.csr_matrix((vals.ravel(), (np.broadcast_to(rows, (n, 3, 3, 3)).ravel(),
-                                         np.broadcast_to(cols, (n, 3, 3, 3)).ravel())), shape=(9 * n, 9 * n))
-
-
-def _facet_point_operators(nodes, N, dN, n_u):
-    """Sparse maps u -> (x_q - X_q, x_,1, x_,2) at facet points (3 comps each), rows (facet, q, k)."""
-    nf, nq = nodes.shape[0], N.shape[0]
-    k = np.arange(3)
-    rows = (3 * (np.arange(nf)[:, None, None, None] * nq + np.arange(nq)[None, :, None, None])
-            + k[None, None, None, :])
-    cols = 3 * nodes[:, None, :, None] + k[None, None, None, :]
-    shape = (nf, nq, nodes.shape[1], 3)
-    r, c = np.broadcast_to(rows, shape).ravel(), np.broadcast_to(cols, shape).ravel()
-
-    def op(values):
-        v = np.broadcast_to(values[None, :, :, None], shape).ravel()
-        M = sp.csr_matrix((v, (r, c)), shape=(3 * nf * nq, n_u))
-        M.sum_duplicates()
-        return M
-    return op(N), op(dN[:, :, 0]), op(dN[:, :, 1])
-
-
-def _facet_quadrature(pb: MechanicsProblem, marker: str):
-    """P2 nodes (nf, 6), displacement dofs (nf, 18) and the problem's quadrature of the facets ``marker``."""
-    ids = pb.mesh.facets_of(marker)
-    tri = pb.mesh.facets[ids]
-    nodes = pb.space.p2.facet_nodes(tri)
-    dofs = (3 * nodes[:, :, None] + np.arange(3)).reshape(len(ids), 18)
-    return nodes, dofs, FacetQuadrature(pb.mesh, nodes, tri, pb.cq.degree)
-
-
-@dataclass
-class _PressureOperators:
-    key: str
-    X1: sp.csr_matrix  # u -> x_,1 at the facet points (3 per point)
-    X2: sp.csr_matrix
-    X1_ref: np.ndarray  # x_,1 of the reference geometry
-    X2_ref: np.ndarray
-    Bnda: sp.csr_matrix  # (n_dofs, 3 n_points) residual rows per unit pressure
-
-
-@dataclass
-class MechanicsOperators:
-    """Linear operators of the lifted residual of one :class:`MechanicsProblem` (shared by its states)."""
-
-    n_dofs: int
-    n_u: int
-    n_points: int
-    free: np.ndarray
-    constrained: np.ndarray
-    D: sp.csr_matrix  # (9 n_points, n_u): vec(F~_q) = D u + offset
-    offset: np.ndarray  # (9 n_points,)
-    Np: sp.csr_matrix  # (n_points, n_p): p_q = Np p
-    Nv: sp.csr_matrix  # (n_points, n_vertices): P1 field values at the points
-    Bu: sp.csr_matrix  # (n_u, 9 n_points): R_u = Bu vec(P~)
-    Bp: sp.csr_matrix  # (n_p, n_points): R_p = Bp Jm1
-    pressure: list  # of _PressureOperators
-    springs: dict  # key -> (n_dofs, n_dofs) spring matrix per unit stiffness
-    rotated: bool
-
-
-def mechanics_operators(pb: MechanicsProblem) -> MechanicsOperators:
-    """The sparse operators of the lifted Taylor-Hood residual of ``pb`` (cells, pressures, springs)."""
-    cq = pb.cq
-    nc, nq = cq.dx.shape
-    n_points = nc * nq
-    space = pb.space
-    nodes = space.p2.cell_nodes  # (nc, 10)
-    point = np.arange(n_points).reshape(nc, nq)
-    rows = (9 * point[:, :, None, None, None] + 3 * np.arange(3)[None, None, None, :, None]
-            + np.arange(3)[None, None, None, None, :])
-    rows = np.broadcast_to(rows, (nc, nq, 10, 3, 3))
-    cols = np.broadcast_to((3 * nodes[:, None, :, None, None] + np.arange(3)[None, None, None, :, None]),
-                           (nc, nq, 10, 3, 3))
-    vals = np.broadcast_to(cq.dN[:, :, :, None, :], (nc, nq, 10, 3, 3))
-    D = sp.csr_matrix((vals.ravel(), (rows.ravel(), cols.ravel())), shape=(9 * n_points, space.n_u))
-    prow = np.broadcast_to(point[:, :, None], (nc, nq, 4))
-    pcol = np.broadcast_to(pb.mesh.cells[:, None, :], (nc, nq, 4))
-    pval = np.broadcast_to(cq.N1[None, :, :], (nc, nq, 4))
-    Np = sp.csr_matrix((pval.ravel(), (prow.ravel(), pcol.ravel())), shape=(n_points, space.n_p))
-    Nv = sp.csr_matrix((pval.ravel(), (prow.ravel(), pcol.ravel())), shape=(n_points, pb.mesh.n_vertices))
-    wP = np.repeat(cq.dx.reshape(-1), 9)
-    Bu = (D.T @ sp.diags(wP)).tocsr()
-    Bp = (Np.T @ sp.diags(cq.dx.reshape(-1))).tocsr()
-    offset = np.tile(np.eye(3).reshape(9), n_points)
-    rotated = not np.allclose(pb.fibres, np.eye(3).reshape(1, 9), rtol=0, atol=1e-14)
-    if rotated:
-        T = _rotation_blocks(pb.fibres)
-        D = (T @ D).tocsr()
-        offset = T @ offset
-        Bu = (Bu @ T.T).tocsr()
-    for M in (D, Np, Nv, Bu, Bp):
-        M.sum_duplicates()
-        M.sort_indices()
-    n_u = space.n_u
-    pressure = []
-    Xref = space.p2.node_coords.reshape(-1)
-    for bc in pb.pressure:
-        fnodes, fdofs, quad = _facet_quadrature(pb, bc.marker)
-        _, X1, X2 = _facet_point_operators(fnodes, quad.N, quad.dN, n_u)
-        nf, nfq = fnodes.shape[0], quad.N.shape[0]
-        k = np.arange(3)
-        brow = np.broadcast_to(fdofs.reshape(-1, 1, 6, 3), (nf, nfq, 6, 3))
-        bcol = np.broadcast_to((3 * (np.arange(nf)[:, None] * nfq + np.arange(nfq)[None, :]))[:, :, None, None] + k,
-                               brow.shape)
-        bval = np.broadcast_to((quad.w[:, None] * quad.N)[None, :, :, None], brow.shape)
-        Bnda = sp.csr_matrix((bval.ravel(), (brow.ravel(), bcol.ravel())), shape=(space.n_dofs, 3 * nf * nfq))
-        pressure.append(_PressureOperators(bc.key, X1, X2, X1 @ Xref, X2 @ Xref, Bnda))
-    springs = {}
-    for bc in pb.springs:
-        _, fdofs, quad = _facet_quadrature(pb, bc.marker)
-        Ks = forms.facet_mass(quad, bc.components)
-        r = np.broadcast_to(fdofs[:, :, None], Ks.shape).ravel()
-        c = np.broadcast_to(fdofs[:, None, :], Ks.shape).ravel()
-        S = sp.csr_matrix((Ks.ravel(), (r, c)), shape=(space.n_dofs, space.n_dofs))
-        S.sum_duplicates()
-        springs[bc.key] = S
-    return MechanicsOperators(space.n_dofs, n_u, n_points, pb.free, pb.constrained, D, offset, Np, Nv, Bu, Bp,
-                              pressure, springs, rotated)
-
-
-# --------------------------------------------------------------------------------------------------
-# State blocks
-# --------------------------------------------------------------------------------------------------
-@dataclass
-class StateBlock:
-    """The Pyomo block of one load state and handles to its variables (see the module docstring)."""
-
-    key: Any
-    block: Any
-    builder: "StateBuilder"
-    w: list  # all dofs (Dirichlet dofs fixed)
-    stress: list  # P~ (9 per point)
-    jm1: list  # J - 1 per point
-    nda: list  # n da per pressure facet point (3 each), all pressure conditions
-    pressures: dict  # key -> value of this state
-    stiffnesses: dict  # spring key -> value of this state
-    w0: np.ndarray
-    counts: dict = field(default_factory=dict)
-
-    def _full_rows(self) -> tuple[sp.csr_matrix, list]:
-        """R_full = M [P~, Jm1, nda, w] over all dofs, and those column variables."""
-        ops = self.builder.operators
-        n_p = ops.n_dofs - ops.n_u
-        blocks = [sp.vstack([ops.Bu, sp.csr_matrix((n_p, 9 * ops.n_points))]),
-                  sp.vstack([sp.csr_matrix((ops.n_u, ops.n_points)), ops.Bp])]
-        for po in ops.pressure:
-            blocks.append(self.pressures[po.key] * po.Bnda)
-        S = sp.csr_matrix((ops.n_dofs, ops.n_dofs))
-        for key, Sk in ops.springs.items():
-            S = S + self.stiffnesses[key] * Sk
-        blocks.append(S)
-        return sp.hstack(blocks, format="csr"), self.stress + self.jm1 + self.nda + self.w
-
-    def reaction(self, indicator: np.ndarray, name: str = "t"):
-        """A variable t = e . R_full(w) (e over all dofs: the consistent reaction of constrained dofs)."""
-        M, cols = self._full_rows()
-        row = sp.csr_matrix(np.asarray(indicator, float)[None, :]) @ M
-        row.sum_duplicates()
-        t0 = float((row @ self.builder.column_values(self))[0])
-        setattr(self.block, name, pyo.Var(initialize=t0))
-        t = getattr(self.block, name)
-        coefs, idx = csr_rows(row)[0]
-        setattr(self.block, f"{name}_def",
-                pyo.Constraint(expr=linear([1.0] + [-c for c in coefs], [t] + [cols[i] for i in idx]) == 0.0))
-        self.counts[name] = 1
-        return t
-
-    def linear_observation(self, name: str, B: sp.spmatrix, offset=0.0) -> list:
-        """Variables y = B w + offset (e.g. segment strains of kind ``grad_u`` or ``deformation``)."""
-        B = sp.csr_matrix(B)
-        y = _var_list(self.block, name, B @ self.w0 + offset)
-        self.counts[name] = _definitions(self.block, f"{name}_def", y, csr_rows(B), self.w, offset)
-        return y
-
-    def cavity_volume(self, volume, name: str = "V"):
-        """A variable V = -1/3 sum_q w_q (x_q - x_0) . (x_,1 x x_,2) (thesis eq. 3.13) of a CavityVolume."""
-        ops = self.builder.operators
-        blk = self.block
-        n_u = ops.n_u
-        XV, XV1, XV2 = _facet_point_operators(volume.nodes, volume.N, volume.dN, n_u)
-        nvq = volume.nodes.shape[0] * volume.N.shape[0]
-        Xref = self.builder.problem.space.p2.node_coords.reshape(-1)
-        x_all = Xref + self.w0[:n_u]
-        base = np.tile(volume.base_point, nvq)
-        xv0, xv10, xv20 = XV @ x_all - base, XV1 @ x_all, XV2 @ x_all
-        xv = _var_list(blk, f"{name}_x", xv0)
-        xv1 = _var_list(blk, f"{name}_x1", xv10)
-        xv2 = _var_list(blk, f"{name}_x2", xv20)
-        u = self.w[:n_u]
-        n = _definitions(blk, f"{name}_x_def", xv, csr_rows(XV), u, XV @ Xref - base)
-        n += _definitions(blk, f"{name}_x1_def", xv1, csr_rows(XV1), u, XV1 @ Xref)
-        n += _definitions(blk, f"{name}_x2_def", xv2, csr_rows(XV2), u, XV2 @ Xref)
-        wq = np.tile(volume.w, volume.nodes.shape[0])  # facet-major (facet, q)
-        V0 = float(-np.sum(wq * np.einsum("ik,ik->i", xv0.reshape(-1, 3),
-                                          np.cross(xv10.reshape(-1, 3), xv20.reshape(-1, 3)))) / 3.0)
-        setattr(blk, name, pyo.Var(initialize=V0))
-        V = getattr(blk, name)
-        triple = []
-        for f in range(nvq):
-            x, a, b = xv[3 * f:3 * f + 3], xv1[3 * f:3 * f + 3], xv2[3 * f:3 * f + 3]
-            c = float(wq[f]) / 3.0
-            for i, j, kk in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
-                triple.append(c * x[i] * (a[j] * b[kk] - a[kk] * b[j]))
-        setattr(blk, f"{name}_def", pyo.Constraint(expr=V + sum(triple) == 0.0))
-        self.counts[name] = n + 1
-        return V
-
-    def state_vector(self) -> np.ndarray:
-        """All dofs w of the state (Dirichlet values included)."""
-        return np.array([v.value for v in self.w], dtype=float)
-
-    def equilibrium_duals(self, dual_suffix) -> np.ndarray:
-        """Duals of the equilibrium rows (free-dof order) from the model's ``dual`` suffix."""
-        eq = self.block.equilibrium
-        return np.array([dual_suffix.get(eq[r], np.nan) for r in range(len(eq))])
-
-
-class StateBuilder:
-    """Builds the Pyomo blocks of the load states of one :class:`MechanicsProblem`.
-
-    Parameters
-    ----------
-    problem:
-        the mechanics problem (mesh, law, fibres, boundary conditions).
-    free_fields:
-        the law's fields that are optimisation variables; the others are folded into the lifted law at
-        their current (constant) values in ``problem.inputs``.
-    share_threshold, max_tree:
-        lifting parameters (:class:`~cardiac_nlp.nlp.lifting.LiftedPointLaw`).
-    """
-
-    def __init__(self, problem: MechanicsProblem, free_fields: Sequence[str], *, share_threshold: int = 8,
-                 max_tree: int = 60):
-        self.problem = problem
-        names = problem.model.field_names
-        unknown = [f for f in free_fields if f not in names]
-        if unknown:
-            raise InputError(f"unknown field(s) {unknown} of the law {problem.model.key}", field="controls",
-                             fix=f"use {', '.join(names)}")
-        fixed = {}
-        for f in names:
-            if f in free_fields:
-                continue
-            v = problem.inputs[f]
-            if v.size != 1:
-                raise InputError(f"field '{f}' is a P1 field: the full space folds only constant fixed fields",
-                                 field=f, fix=f"make '{f}' a control or a constant")
-            fixed[f] = float(v[0])
-        self.law: LiftedPointLaw
-        self.law, free = lifted_stress_law(problem.model, fibres=np.eye(3), fixed_fields=fixed,
-                                           share_threshold=share_threshold, max_tree=max_tree)
-        self.free_fields = tuple(free)  # in the law's order
-        self.operators = mechanics_operators(problem)
-        ops = self.operators
-        self._rows = {"D": csr_rows(ops.D), "Np": csr_rows(ops.Np), "Nv": csr_rows(ops.Nv)}
-
-    def column_values(self, state: StateBlock) -> np.ndarray:
-        """Current values of the columns of :meth:`StateBlock._full_rows`."""
-        return np.array([v.value for v in state.stress + state.jm1 + state.nda + state.w], float)
-
-    def add_state(self, blk, key, inputs: Mapping[str, np.ndarray], w0: np.ndarray,
-                  fields: Mapping[str, Sequence]) -> StateBlock:
-        """Variables and constraints of one load state in the Pyomo block ``blk``.
-
-        ``inputs``: the state's inputs (Dirichlet values, pressures, spring stiffnesses; the problem's
-        ``with_inputs``); ``w0``: its starting state (a forward solution: feasible); ``fields``: for each
-        free field, its Pyomo variables (one: a constant, n_vertices: a P1 field) with numeric values.
-        """
-        pb = self.problem
-        ops = self.operators
-        law = self.law
-        n_pts, n_u = ops.n_points, ops.n_u
-        w0 = pb.apply_dirichlet(np.asarray(w0, float), dict(inputs))
-        counts: dict[str, int] = {}
-
-        blk.w = pyo.Var(range(ops.n_dofs), initialize=dict(enumerate(w0.tolist())))
-        for d in ops.constrained.tolist():
-            blk.w[d].fix(float(w0[d]))
-        w = [blk.w[d] for d in range(ops.n_dofs)]
-
-        # lifted point values of the free fields (constants are used directly)
-        leaves_m, m0 = [], []
-        for name in self.free_fields:
-            vs = list(fields[name])
-            values = np.array([pyo.value(v) for v in vs], float)
-            if len(vs) == 1:
-                leaves_m.append([vs[0]] * n_pts)
-                m0.append(np.full(n_pts, values[0]))
-            elif len(vs) == pb.mesh.n_vertices:
-                mq0 = ops.Nv @ values
-                mq = _var_list(blk, f"{name}_q", mq0)
-                counts[f"{name}_q"] = _definitions(blk, f"{name}_q_def", mq, self._rows["Nv"], vs, 0.0)
-                leaves_m.append(mq)
-                m0.append(mq0)
-            else:
-                raise InputError(f"field '{name}' has {len(vs)} variables", field=name,
-                                 fix=f"give 1 or {pb.mesh.n_vertices} (one per vertex)")
-
-        F0 = ops.D @ w0[:n_u] + ops.offset
-        pq0 = ops.Np @ w0[n_u:]
-        aux0, out0 = law.evaluate({"F": F0.reshape(n_pts, 9), "p": pq0[:, None],
-                                   "m": np.column_stack(m0) if m0 else np.zeros((n_pts, 0))})
-        F = _var_list(blk, "F", F0)
-        pq = _var_list(blk, "pq", pq0)
-        n_aux = law.n_aux
-        aux = _var_list(blk, "aux", aux0.reshape(-1))
-        P = _var_list(blk, "P", out0[:, :9].reshape(-1))
-        Jm1 = _var_list(blk, "Jm1", out0[:, 9])
-        counts["F"] = _definitions(blk, "F_def", F, self._rows["D"], w, ops.offset)
-        counts["p"] = _definitions(blk, "p_def", pq, self._rows["Np"], w[n_u:], 0.0)
-
-        aux_exprs, P_exprs, J_exprs = [], [], []
-        leaves: dict[str, Any] = {}
-        for q in range(n_pts):
-            A = aux[n_aux * q:n_aux * (q + 1)]
-            leaves["F"], leaves["p"] = F[9 * q:9 * q + 9], [pq[q]]
-            leaves["m"] = [lm[q] for lm in leaves_m]
-            definitions, outputs = law.point_expressions(leaves, A)
-            aux_exprs.extend(A[a] - e == 0.0 for a, e in enumerate(definitions))
-            P_exprs.extend(P[9 * q + c] - outputs[c] == 0.0 for c in range(9))
-            J_exprs.append(Jm1[q] - outputs[9] == 0.0)
-        blk.aux_def = pyo.Constraint(range(len(aux_exprs)), rule=lambda b, i: aux_exprs[i])
-        blk.P_def = pyo.Constraint(range(len(P_exprs)), rule=lambda b, i: P_exprs[i])
-        blk.J_def = pyo.Constraint(range(len(J_exprs)), rule=lambda b, i: J_exprs[i])
-        counts.update(aux=len(aux_exprs), P=len(P_exprs), J=len(J_exprs))
-
-        # follower pressure: x_,1, x_,2 (linear) and n da = x_,1 x x_,2 (bilinear) per facet point
-        nda_all = []
-        pressures = {}
-        for k, po in enumerate(ops.pressure):
-            pressures[po.key] = float(inputs[po.key][0])
-            x10, x20 = po.X1 @ w0[:n_u] + po.X1_ref, po.X2 @ w0[:n_u] + po.X2_ref
-            nda0 = np.cross(x10.reshape(-1, 3), x20.reshape(-1, 3)).reshape(-1)
-            x1 = _var_list(blk, f"x1_{k}", x10)
-            x2 = _var_list(blk, f"x2_{k}", x20)
-            nda = _var_list(blk, f"nda_{k}", nda0)
-            counts[f"x1_{k}"] = _definitions(blk, f"x1_{k}_def", x1, csr_rows(po.X1), w[:n_u], po.X1_ref)
-            counts[f"x2_{k}"] = _definitions(blk, f"x2_{k}_def", x2, csr_rows(po.X2), w[:n_u], po.X2_ref)
-            exprs = []
-            for f in range(len(nda) // 3):
-                a, b = x1[3 * f:3 * f + 3], x2[3 * f:3 * f + 3]
-                for i, j, kk in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
-                    exprs.append(nda[3 * f + i] - (a[j] * b[kk] - a[kk] * b[j]) == 0.0)
-            setattr(blk, f"nda_{k}_def", pyo.Constraint(range(len(exprs)), rule=lambda b, i, e=exprs: e[i]))
-            counts[f"nda_{k}"] = len(exprs)
-            nda_all.extend(nda)
-        stiffnesses = {key: float(inputs[key][0]) for key in ops.springs}
-
-        state = StateBlock(key, blk, self, w, P, Jm1, nda_all, pressures, stiffnesses, w0, counts)
-        M, cols = state._full_rows()
-        rows = csr_rows(M[ops.free])
-        eq_exprs = [linear(coefs, [cols[j] for j in idx]) == 0.0 for coefs, idx in rows]
-        blk.equilibrium = pyo.Constraint(range(len(eq_exprs)), rule=lambda b, r: eq_exprs[r])
-        counts["equilibrium"] = len(eq_exprs)
-        counts["points"] = n_pts
-        return state
+def state_builder(problem: MechanicsProblem, free_fields: Sequence[str], *, formulation: str = "greybox",
+                  **options) -> StateBuilder | LiftedStateBuilder:
+    """A state builder of ``formulation`` (``greybox``: :class:`StateBuilder` with its ``parameter_copies``
+    option; ``lifted``: :class:`LiftedStateBuilder` with ``share_threshold``, ``max_tree``)."""
+    if formulation == "greybox":
+        return StateBuilder(problem, free_fields, **options)
+    if formulation == "lifted":
+        return LiftedStateBuilder(problem, free_fields, **options)
+    raise InputError(f"unknown full-space formulation {formulation!r}", field="formulation",
+                     fix=f"use {' or '.join(FORMULATIONS)}")
 
 
 # --------------------------------------------------------------------------------------------------
@@ -477,9 +87,11 @@ class FullSpaceNLP:
 
     ``model`` (a ``ConcreteModel`` with one active objective and the ``dual``/``ipopt_zL_out``/
     ``ipopt_zU_out`` import suffixes), ``controls`` and ``control_vars`` (the Pyomo variable of each control
-    entry, in order), ``states`` (:class:`StateBlock` s), ``counts`` (equality rows and variables by kind),
-    ``build_s``; ``report`` (optional) gives the problem's quantities at the current values.  The compiled
-    bridge is kept in ``bridge`` after the first solve and reused by later ones.
+    entry, in order), ``states`` (:class:`StateBlock` or :class:`LiftedStateBlock` s), ``counts`` (equality
+    rows and variables by kind), ``build_s``; ``report`` (optional) gives the problem's quantities at the
+    current values.  Construction attaches the grey-box blocks of the states' builders to ``model``
+    (``equilibrium_0``, ...; their time is added to ``build_s``).  The compiled bridge is kept in ``bridge``
+    after the first solve and reused by later ones.
     """
 
     model: pyo.ConcreteModel
@@ -490,6 +102,17 @@ class FullSpaceNLP:
     build_s: float = 0.0
     report: Callable[["FullSpaceNLP"], dict] | None = None
     bridge: Any = None
+
+    def __post_init__(self) -> None:
+        started = time.perf_counter()
+        builders = []
+        for st in self.states:
+            if hasattr(st.builder, "attach") and all(st.builder is not b for b in builders):
+                builders.append(st.builder)
+        for i, b in enumerate(builders):
+            if b.block is None:
+                b.attach(self.model, f"equilibrium_{i}")
+        self.build_s += time.perf_counter() - started
 
     def control_values(self) -> np.ndarray:
         return np.array([pyo.value(v) for v in self.control_vars], float)
@@ -504,8 +127,9 @@ class FullSpaceNLP:
                 return s
         raise KeyError(key)
 
-    def equilibrium_duals(self) -> dict:
-        return {s.key: s.equilibrium_duals(self.model.dual) for s in self.states}
+    def equilibrium_duals(self, result) -> dict:
+        """Duals of every state's equilibrium rows in a :class:`~cardiac_nlp.nlp.pyomo_ipopt.BridgeResult`."""
+        return {s.key: s.equilibrium_duals(result) for s in self.states}
 
 
 def new_model(name: str, controls: Controls, initial) -> tuple[pyo.ConcreteModel, list]:
@@ -523,7 +147,7 @@ def new_model(name: str, controls: Controls, initial) -> tuple[pyo.ConcreteModel
     return model, [model.controls[i] for i in index]
 
 
-def tally(controls: Controls, states: Sequence[StateBlock]) -> dict[str, int]:
+def tally(controls: Controls, states: Sequence[StateBlock | LiftedStateBlock]) -> dict[str, int]:
     """Equality rows by kind over all states, with ``equilibrium``, ``lifted`` (every other row),
     ``equality_constraints`` and ``variables`` (controls + one variable per row: the free dofs for the
     equilibrium rows, the defined quantity for the others)."""
@@ -552,14 +176,16 @@ def solve_full_space(nlp: FullSpaceNLP, *, hessian: str = "exact", options: Mapp
     solution); ``warm_start`` (a previous result of the same model) adds its multipliers
     (``warm_start_init_point=yes``).  ``options`` go to IPOPT and win over
     :data:`FULL_SPACE_IPOPT_DEFAULTS` and, for models with states and ``mumps_defaults``,
-    :data:`~cardiac_nlp.nlp.pyomo_ipopt.MUMPS_FE_OPTIONS`.  ``hessian``: ``exact`` | ``limited-memory``.
+    :data:`FORMULATION_MUMPS_OPTIONS` of the states' formulation.  ``hessian``: ``exact`` (the Lagrangian's),
+    ``gauss-newton`` (the objective's alone), ``hybrid`` (Gauss-Newton until the objective stagnates, then
+    exact) or ``limited-memory`` (:mod:`cardiac_nlp.nlp.pyomo_ipopt`).
     """
-    from .pyomo_ipopt import MUMPS_FE_OPTIONS, solve_pyomo
+    from .pyomo_ipopt import solve_pyomo
 
     started = time.perf_counter()
     merged = dict(FULL_SPACE_IPOPT_DEFAULTS)
     if mumps_defaults and nlp.states:
-        merged.update(MUMPS_FE_OPTIONS)
+        merged.update(FORMULATION_MUMPS_OPTIONS[nlp.states[0].builder.formulation])
     f0 = float(pyo.value(next(nlp.model.component_data_objects(pyo.Objective, active=True))))
     if f0 > 0 and math.isfinite(f0):
         merged["obj_scaling_factor"] = 1.0 / f0
@@ -581,7 +207,7 @@ def solve_full_space(nlp: FullSpaceNLP, *, hessian: str = "exact", options: Mapp
     m = nlp.control_values()
     multipliers: dict[str, Any] = {"lower": controls.split(zl), "upper": controls.split(zu)}
     if nlp.states:
-        multipliers["equilibrium"] = nlp.equilibrium_duals()
+        multipliers["equilibrium"] = nlp.equilibrium_duals(res)
     counts = {**nlp.counts, **res.counts, **res.nlp.template_counts, "n_variables": res.nlp.n,
               "n_constraints": res.nlp.m, "build_s": model_build + bridge_build, "solve_s": res.ipopt_s,
               "pyomo_build_s": model_build, "bridge_build_s": bridge_build, "linear_solves": res.iterations + 1}
@@ -594,5 +220,6 @@ def solve_full_space(nlp: FullSpaceNLP, *, hessian: str = "exact", options: Mapp
                      counts=counts, settings={"hessian": hessian, "ipopt_options": merged}, nlp=nlp, raw=res)
 
 
-__all__ = ["StateBuilder", "StateBlock", "MechanicsOperators", "mechanics_operators", "FullSpaceNLP",
-           "new_model", "control_fields", "tally", "solve_full_space", "linear", "csr_rows", "FULL_SPACE_IPOPT_DEFAULTS"]
+__all__ = ["StateBuilder", "StateBlock", "LiftedStateBuilder", "LiftedStateBlock", "state_builder", "FORMULATIONS",
+           "FORMULATION_MUMPS_OPTIONS",
+           "FullSpaceNLP", "new_model", "control_fields", "tally", "solve_full_space", "FULL_SPACE_IPOPT_DEFAULTS"]

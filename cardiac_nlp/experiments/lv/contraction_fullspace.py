@@ -1,8 +1,10 @@
 """One LV contraction state in full space: gamma and the state as variables of one Pyomo NLP.
 
-The state block comes from :class:`~cardiac_nlp.nlp.fullspace.StateBuilder` (the lifted Taylor-Hood residual
-in the fibre frame, follower pressure, base springs; the material constants folded into the law and gamma a
-P1 control field); its observations are the cavity volume (eq. 3.13) and the segment strains (eq. 3.11, linear
+The state block comes from :func:`~cardiac_nlp.nlp.fullspace.state_builder`: by default the grey-box
+formulation (the state's dofs and gamma are the only variables; equilibrium with follower pressure and base
+springs served by the forward solver's compiled kernels), or ``formulation="lifted"`` (the lifted Taylor-Hood
+residual in the fibre frame, the material constants folded into the law; the pure-Pyomo cross-check).
+gamma is a P1 control field; the state's observations are the cavity volume (eq. 3.13) and the segment strains (eq. 3.11, linear
 in the state).  The objective is eq. 3.16 plus the gradient regulariser lam gamma^T K gamma.  The duals of the
 equilibrium rows are the reduced adjoint state (:func:`compare_duals`).
 """
@@ -16,7 +18,7 @@ import pyomo.environ as pyo
 from pyomo.common.gc_manager import PauseGC
 
 from ...nlp.controls import Controls
-from ...nlp.fullspace import FullSpaceNLP, StateBuilder, control_fields, new_model, solve_full_space, tally
+from ...nlp.fullspace import FullSpaceNLP, control_fields, new_model, solve_full_space, state_builder, tally
 from ...nlp.result import FitResult
 from .contraction import LVContractionProblem, lv_reduced_gradient
 
@@ -39,13 +41,15 @@ def _report(nlp: ContractionFullSpace) -> dict:
     return {"parts": nlp.problem.objective_parts(w, nlp.gamma()), "w": w}
 
 
-def build_full_space(problem: LVContractionProblem, gamma0=None, w0=None) -> ContractionFullSpace:
-    """The Pyomo model of one contraction state, started at the forward solution for ``gamma0``."""
+def build_full_space(problem: LVContractionProblem, gamma0=None, w0=None, *,
+                     formulation: str = "greybox") -> ContractionFullSpace:
+    """The Pyomo model of one contraction state, started at the forward solution for ``gamma0`` (``w0`` if
+    given); ``formulation``: ``greybox`` or ``lifted`` (:func:`~cardiac_nlp.nlp.fullspace.state_builder`)."""
     with PauseGC():  # millions of small expression objects: the cyclic GC would rescan the model
-        return _build(problem, gamma0, w0)
+        return _build(problem, gamma0, w0, formulation)
 
 
-def _build(problem: LVContractionProblem, gamma0, w0) -> ContractionFullSpace:
+def _build(problem: LVContractionProblem, gamma0, w0, formulation) -> ContractionFullSpace:
     started = time.perf_counter()
     pb = problem.mechanics
     nv = problem.n_gamma
@@ -54,7 +58,7 @@ def _build(problem: LVContractionProblem, gamma0, w0) -> ContractionFullSpace:
         w0 = problem.forward(g0).w
     controls = Controls([("gamma", nv)], lower=0.0, upper=problem.gamma_max)
     model, gam = new_model("lv_contraction_fullspace", controls, g0)
-    builder = StateBuilder(pb, ("gamma",))
+    builder = state_builder(pb, ("gamma",), formulation=formulation)
     model.state = pyo.Block()
     state = builder.add_state(model.state, "contraction", problem.inputs(g0), w0, control_fields(controls, gam))
     V = state.cavity_volume(problem.volume, name="V")
@@ -67,22 +71,25 @@ def _build(problem: LVContractionProblem, gamma0, w0) -> ContractionFullSpace:
         + problem.lam * sum(float(v) * gam[i] * gam[j] for i, j, v in zip(reg.row, reg.col, reg.data))),
         sense=pyo.minimize)
     counts = tally(controls, [state])
-    counts["n_aux"] = builder.law.n_aux
+    counts["formulation"] = formulation
+    if formulation == "lifted":
+        counts["n_aux"] = builder.law.n_aux
     return ContractionFullSpace(model, controls, gam, [state], counts, time.perf_counter() - started,
                                 report=_report, problem=problem)
 
 
 def fit_full_space(problem: LVContractionProblem, gamma0=None, *, nlp: ContractionFullSpace | None = None,
-                   warm_start: FitResult | None = None, **solve_options) -> FitResult:
+                   warm_start: FitResult | None = None, formulation: str = "greybox", **solve_options) -> FitResult:
     """Full-space IPOPT (exact Hessian by default) of one contraction state from ``gamma0``.
 
     ``nlp`` (or the ``nlp`` of ``warm_start``) is a compiled model to re-solve from its current values;
-    ``solve_options`` go to :func:`~cardiac_nlp.nlp.fullspace.solve_full_space`.
+    otherwise one of ``formulation`` is built (:func:`build_full_space`).  ``solve_options`` go to
+    :func:`~cardiac_nlp.nlp.fullspace.solve_full_space`.
     """
     if nlp is None and warm_start is not None:
         nlp = warm_start.nlp
     if nlp is None:
-        nlp = build_full_space(problem, gamma0)
+        nlp = build_full_space(problem, gamma0, formulation=formulation)
     return solve_full_space(nlp, warm_start=warm_start, **solve_options)
 
 

@@ -6,9 +6,12 @@
     s.t.               R_F(w_k, m) = 0,      k = 1..K = modes x Gauss points
                        m_lower <= m <= m_upper
 
-The FE cube's states are blocks of :class:`~cardiac_nlp.nlp.fullspace.StateBuilder` (lifted Taylor-Hood
-residual, one builder per mode's mesh and boundary conditions), each with its consistent plate reaction t_k
-as the observation; the eight parameters are constants shared by all blocks.  The homogeneous model has no
+The FE cube's states come from :func:`~cardiac_nlp.nlp.fullspace.state_builder` (one builder per mode's
+mesh and boundary conditions), each with its consistent plate reaction t_k as the observation: by default
+grey-box blocks (states and parameters are the only variables, the equilibrium rows of a mode's states served
+by the compiled element kernels), or the lifted Taylor-Hood residual (``formulation="lifted"``, the pure-Pyomo
+cross-check).  The eight parameters are constants shared by all states (or copied per state,
+``parameter_copies``).  The homogeneous model has no
 state: the force L^2 (dpsi/dF)_ji(F(gamma_k), m) is a closed expression of the parameters (the lifted law
 with F numeric, constant-folded), and the NLP has only the parameters as variables.  The data forces are
 mutable ``Param`` s (:meth:`ShearFullSpace.set_data`), so new data re-solve the compiled NLP, warm.
@@ -30,7 +33,7 @@ from pyomo.common.gc_manager import PauseGC
 
 from ...errors import ConvergenceError, InputError
 from ...mechanics.adjoint import adjoint_solve
-from ...nlp.fullspace import (FullSpaceNLP, StateBuilder, control_fields, new_model, solve_full_space, tally)
+from ...nlp.fullspace import FullSpaceNLP, control_fields, new_model, solve_full_space, state_builder, tally
 from ...nlp.lifting import lifted_stress_law
 from ...nlp.result import FitResult
 from .data import ShearData
@@ -62,6 +65,10 @@ class ShearFullSpace(FullSpaceNLP):
         for mode in self.problem.modes:
             for k, d in enumerate(self.problem.points[mode][2]):
                 self.model.data[mode, k] = float(d)
+
+
+#: state initialisations of :func:`build_full_space`
+INITIALIZATIONS = ("forward", "affine", "zero")
 
 
 def _top_values(pb, j: int, c: float) -> np.ndarray:
@@ -106,20 +113,37 @@ def _report(nlp: ShearFullSpace) -> dict:
     return {"I_mN": math.sqrt(max(float(pyo.value(nlp.model.misfit)), 0.0))}
 
 
-def build_full_space(problem: ShearFitProblem, m0, *, initialize: str = "forward", share_threshold: int = 8,
-                     max_tree: int = 60) -> ShearFullSpace:
+def build_full_space(problem: ShearFitProblem, m0, *, initialize: str = "forward", formulation: str = "greybox",
+                     parameter_copies: bool = False, share_threshold: int = 8, max_tree: int = 60) -> ShearFullSpace:
     """The Pyomo model of the full-space shear fit (see the module docstring).
 
-    ``initialize="forward"`` starts every state at the forward solution for ``m0`` (lifted variables at their
-    definitions); ``"zero"`` at the undeformed state with the prescribed plate displacement.  Built with
-    Python's cyclic garbage collector paused: millions of small expression objects otherwise trigger full
-    collections over the growing model (3-4x slower).
+    ``initialize="forward"`` starts every state at the forward solution for ``m0`` (Newton continuation
+    along each mode; lifted variables at their definitions); ``"affine"`` at the homogeneous simple shear
+    u = c/L X_i e_j (which meets both plates' conditions) with zero pressure, without any forward solve;
+    ``"zero"`` at the undeformed state with the prescribed plate displacement.  ``formulation``: ``greybox``
+    (states and parameters only, kernel-served equilibrium; ``parameter_copies`` per state) or ``lifted``
+    (the pure-Pyomo cross-check; ``share_threshold``, ``max_tree``).  Built with Python's cyclic garbage
+    collector paused: millions of small expression objects otherwise trigger full collections over the
+    growing model (3-4x slower).
     """
+    if formulation == "greybox":
+        options = {"parameter_copies": parameter_copies}
+    else:
+        options = {"share_threshold": share_threshold, "max_tree": max_tree}
     with PauseGC():
-        return _build(problem, m0, initialize, share_threshold, max_tree)
+        return _build(problem, m0, initialize, formulation, options)
 
 
-def _build(problem: ShearFitProblem, m0, initialize, share_threshold, max_tree) -> ShearFullSpace:
+def _affine_state(pb, mode: str, c: float) -> np.ndarray:
+    """The homogeneous simple shear u = (c / L) X_i e_j of mode (i, j), zero pressure."""
+    i, j = parse_mode(mode)
+    X = pb.space.p2.node_coords
+    u = np.zeros_like(X)
+    u[:, j] = c * (X[:, i] - X[:, i].min()) / (X[:, i].max() - X[:, i].min())
+    return np.concatenate([u.reshape(-1), np.zeros(pb.space.n_p)])
+
+
+def _build(problem: ShearFitProblem, m0, initialize, formulation, builder_options) -> ShearFullSpace:
     started = time.perf_counter()
     m0 = problem.clip(problem.param_vector(m0))
     model, cvars = new_model("shear_fullspace", problem.controls, m0)
@@ -151,21 +175,22 @@ def _build(problem: ShearFitProblem, m0, initialize, share_threshold, max_tree) 
         _, j = parse_mode(mode)
         pb, _ = sm.problem(mode)
         fields = _param_fields(sm, m0)
-        builders[mode] = StateBuilder(pb, problem.param_names, share_threshold=share_threshold,
-                                      max_tree=max_tree)
+        builders[mode] = state_builder(pb, problem.param_names, formulation=formulation, **builder_options)
         shears = problem.points[mode][0]
         if initialize == "forward":
             t0 = time.perf_counter()
             for k, res in enumerate(forward_states(sm, mode, shears, m0)):
                 initial[mode, k] = res.w
             forward_s += time.perf_counter() - t0
-        elif initialize != "zero":
+        elif initialize not in INITIALIZATIONS:
             raise InputError(f"unknown initialisation {initialize!r}", field="initialize",
-                             fix="use 'forward' or 'zero'")
+                             fix=f"use {', '.join(INITIALIZATIONS)}")
         for k, gk in enumerate(shears):
             inputs[mode, k] = pb.with_inputs({**fields, "dirichlet:top": _top_values(pb, j, gk * sm.side)})
             if initialize == "zero":
                 initial[mode, k] = pb.apply_dirichlet(pb.zero_state(), inputs[mode, k])
+            elif initialize == "affine":
+                initial[mode, k] = _affine_state(pb, mode, gk * sm.side)
     fields = control_fields(problem.controls, cvars)
     states = []
 
@@ -181,27 +206,32 @@ def _build(problem: ShearFitProblem, m0, initialize, share_threshold, max_tree) 
                                           for s, key in enumerate(keys)), sense=pyo.minimize)
     counts = tally(problem.controls, states)
     counts["forward_init_s"] = forward_s
-    counts["n_aux"] = next(iter(builders.values())).law.n_aux
+    counts["formulation"] = formulation
+    if formulation == "lifted":
+        counts["n_aux"] = next(iter(builders.values())).law.n_aux
     return ShearFullSpace(model, problem.controls, cvars, states, counts, time.perf_counter() - started,
                           report=_report, problem=problem, state_keys=keys)
 
 
 def fit_full_space(problem: ShearFitProblem, m0=None, *, nlp: ShearFullSpace | None = None,
-                   warm_start: FitResult | None = None, initialize: str = "forward", share_threshold: int = 8,
-                   max_tree: int = 60, **solve_options: Any) -> FitResult:
+                   warm_start: FitResult | None = None, initialize: str = "forward", formulation: str = "greybox",
+                   parameter_copies: bool = False, share_threshold: int = 8, max_tree: int = 60,
+                   **solve_options: Any) -> FitResult:
     """Full-space IPOPT fit of the shear parameters (``cardiac-nlp shear fit ... --space full``).
 
     ``nlp`` (or the ``nlp`` of ``warm_start``) is a compiled model to re-solve: its current values are the
     start, unless ``m0`` is given without a warm start (then the parameters are reset to ``m0``, the states
-    kept).  ``solve_options`` go to :func:`~cardiac_nlp.nlp.fullspace.solve_full_space` (``hessian``,
-    ``options`` for IPOPT, ``tee``, ``max_iter``, ``history``, ``mumps_defaults``).
+    kept).  The other build options are those of :func:`build_full_space`; ``solve_options`` go to
+    :func:`~cardiac_nlp.nlp.fullspace.solve_full_space` (``hessian``, ``options`` for IPOPT, ``tee``,
+    ``max_iter``, ``history``, ``mumps_defaults``).
     """
     started = time.perf_counter()
     if nlp is None and warm_start is not None:
         nlp = warm_start.nlp
     if nlp is None:
         nlp = build_full_space(problem, problem.param_vector(m0) if m0 is not None else np.ones(problem.n_params),
-                               initialize=initialize, share_threshold=share_threshold, max_tree=max_tree)
+                               initialize=initialize, formulation=formulation, parameter_copies=parameter_copies,
+                               share_threshold=share_threshold, max_tree=max_tree)
     elif m0 is not None and warm_start is None:
         nlp.set_controls(problem.clip(problem.param_vector(m0)))
     res = solve_full_space(nlp, warm_start=warm_start, **solve_options)
