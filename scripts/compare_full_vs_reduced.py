@@ -12,8 +12,9 @@ counters from a JSON file.  All paths of a case start from the same point:
 * ``lv-coarse``: one contraction state of the coarse prolate-ellipsoid LV (86 gamma unknowns), synthetic data.
 
 Paths: ``full`` -- :func:`cardiac_nlp.experiments.shear.fit.fit` with ``space="full"`` /
-:func:`cardiac_nlp.experiments.lv.contraction.fit_contraction` (exact Hessian, MUMPS pivot order 0, no
-permuting scaling); ``reduced-lbfgs`` and ``reduced-gn`` -- the reduced driver
+:func:`cardiac_nlp.experiments.lv.contraction.fit_contraction` (the grey-box formulation: states and
+parameters only, equilibrium served by the compiled kernels; exact Hessian; MUMPS settings of
+:data:`cardiac_nlp.nlp.fullspace.FORMULATION_MUMPS_OPTIONS`); ``reduced-lbfgs`` and ``reduced-gn`` -- the reduced driver
 :func:`cardiac_nlp.nlp.minimize.minimize_ipopt` with IPOPT's L-BFGS or the misfit's Gauss-Newton matrix
 (log-scaled parameters).  The comparison always includes both reduced Hessians: Gauss-Newton is the best
 reduced method on the shear fits.
@@ -112,6 +113,11 @@ def run_worker(case: str, path: str, args) -> dict:
                     forward_init_s=r.counts.get("forward_init_s"), **extra)
     r = sf.fit(problem, m0, hessian=hessian, options=opts)
     return _row(r, setup_s, I_mN=sf.misfit_mN(r), gauss_points=G, hessian=hessian, model_stats=r.counts["model"])
+
+
+def _json_value(v):
+    """JSON form of numpy values in a result (arrays as lists, e.g. the LV gamma field)."""
+    return v.tolist() if hasattr(v, "tolist") else float(v)
 
 
 # ------------------------------------------------------------------------------------------------ parent
@@ -230,7 +236,7 @@ def main(argv=None) -> int:
             import traceback
 
             result = {"error": f"{type(exc).__name__}: {exc}", "traceback": traceback.format_exc()[-3000:]}
-        Path(args.out).write_text(json.dumps(result, default=float))
+        Path(args.out).write_text(json.dumps(result, default=_json_value))
         return 0
 
     worker_args = ["--gauss-fe", str(args.gauss_fe), "--gauss-hom", str(args.gauss_hom), "--quadrature-degree",
@@ -255,7 +261,7 @@ def main(argv=None) -> int:
             for path in PATHS if path != "full"}
         cases.append(entry)
         if args.json:
-            Path(args.json).write_text(json.dumps({"cases": cases}, indent=1, default=float))
+            Path(args.json).write_text(json.dumps({"cases": cases}, indent=1, default=_json_value))
     print_table(cases)
     return 0
 

@@ -202,6 +202,11 @@ def test_greybox_bridge_derivatives_match_finite_differences():
 
     fd = (lagrangian_gradient(x + h * d) - lagrangian_gradient(x - h * d)) / (2 * h)
     assert np.abs(fd - H @ d).max() <= 1e-5 * np.abs(H @ d).max()
+    # the Gauss-Newton Lagrangian Hessian is the objective's alone, in either structure
+    orow, ocol = bridge.objective_hessian_structure()
+    Hobj = sp.coo_matrix((bridge.objective_hessian(x, 2.0), (orow, ocol)), shape=(bridge.n, bridge.n)).toarray()
+    Hgn = sp.coo_matrix((bridge.hessian(x, lam, 2.0, curvature=False), (hr, hc)), shape=(bridge.n, bridge.n))
+    assert np.allclose(Hgn.toarray(), Hobj, rtol=1e-12, atol=0.0) and np.abs(Hobj).max() > 0
 
 
 def test_homogeneous_full_space_has_only_parameters_and_matches_the_reduced_optimum():
@@ -236,6 +241,15 @@ def test_fe_full_and_reduced_reach_the_same_optimum(fe_ti_fits):
     n_states = sum(problem.points[m][0].size for m in problem.modes)
     n_free = problem.model.problem("FS")[0].n_free
     assert full.counts["n_variables"] == 4 + n_states * (n_free + 1)
+
+
+@pytest.mark.parametrize("hessian", ["exact", "gauss-newton"])
+def test_full_space_lagrangian_hessians_reach_the_same_optimum(fe_ti_problem, fe_ti_fits, hessian):
+    full, _ = fe_ti_fits  # the default, hybrid: Gauss-Newton, then exact once the misfit stagnates
+    assert full.settings["hessian"] == "hybrid" and full.counts["exact_hessian_from"] > 0
+    other = sfs.fit_full_space(fe_ti_problem, HO_START[:4], hessian=hessian, options={"tol": 1e-10})
+    assert other.success and _rel(full.x, other.x) < 1e-6
+    assert abs(full.objective - other.objective) <= 1e-8 * other.objective
 
 
 def test_greybox_and_lifted_formulations_reach_the_same_optimum(fe_ti_problem, fe_ti_fits):

@@ -222,9 +222,11 @@ def fit_full_space(problem: ShearFitProblem, m0=None, *, nlp: ShearFullSpace | N
     ``nlp`` (or the ``nlp`` of ``warm_start``) is a compiled model to re-solve: its current values are the
     start, unless ``m0`` is given without a warm start (then the parameters are reset to ``m0``, the states
     kept).  The other build options are those of :func:`build_full_space`; ``solve_options`` go to
-    :func:`~cardiac_nlp.nlp.fullspace.solve_full_space` (``hessian``, ``options`` for IPOPT, ``tee``,
+    :func:`~cardiac_nlp.nlp.fullspace.solve_full_space` (``hessian``, default ``hybrid``: Gauss-Newton
+    steps on the least-squares misfit until it stagnates, then exact; ``options`` for IPOPT, ``tee``,
     ``max_iter``, ``history``, ``mumps_defaults``).
     """
+    solve_options.setdefault("hessian", "hybrid")
     started = time.perf_counter()
     if nlp is None and warm_start is not None:
         nlp = warm_start.nlp
