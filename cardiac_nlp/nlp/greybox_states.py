@@ -41,7 +41,7 @@ from ..errors import InputError
 from ..fem.assembly import SparseAssembler
 from ..mechanics.problem import MechanicsProblem
 from ..mechanics.state_batch import StateBatch
-from .pyomo_linear import csr_rows, linear_definitions, var_list
+from .pyomo_linear import linear_observation, var_list
 
 
 @dataclass
@@ -90,9 +90,7 @@ class StateBlock:
 
     def linear_observation(self, name: str, B: sp.spmatrix, offset=0.0) -> list:
         """Variables y = B w + offset (e.g. segment strains of kind ``grad_u`` or ``deformation``)."""
-        B = sp.csr_matrix(B)
-        y = var_list(self.block, name, B @ self.w0 + offset)
-        self.counts[name] = linear_definitions(self.block, f"{name}_def", y, csr_rows(B), self.w, offset)
+        y, self.counts[name] = linear_observation(self.block, name, B, self.w, self.w0, offset)
         return y
 
     def _output_var(self, name: str, value: float):

@@ -42,7 +42,7 @@ from ..mechanics import forms
 from ..mechanics.problem import MechanicsProblem
 from ..mechanics.state_batch import facet_quadrature
 from .lifting import LiftedPointLaw, lifted_stress_law
-from .pyomo_linear import csr_rows, linear, linear_definitions, var_list
+from .pyomo_linear import csr_rows, linear, linear_definitions, linear_observation, var_list
 
 
 # --------------------------------------------------------------------------------------------------
@@ -217,9 +217,7 @@ class LiftedStateBlock:
 
     def linear_observation(self, name: str, B: sp.spmatrix, offset=0.0) -> list:
         """Variables y = B w + offset (e.g. segment strains of kind ``grad_u`` or ``deformation``)."""
-        B = sp.csr_matrix(B)
-        y = var_list(self.block, name, B @ self.w0 + offset)
-        self.counts[name] = linear_definitions(self.block, f"{name}_def", y, csr_rows(B), self.w, offset)
+        y, self.counts[name] = linear_observation(self.block, name, B, self.w, self.w0, offset)
         return y
 
     def cavity_volume(self, volume, name: str = "V"):

@@ -49,4 +49,12 @@ def linear_definitions(blk, name: str, lhs: Sequence, rows: list, rhs_vars: Sequ
     return len(exprs)
 
 
-__all__ = ["linear", "csr_rows", "var_list", "linear_definitions"]
+def linear_observation(blk, name: str, B: sp.spmatrix, w: Sequence, w0, offset=0.0) -> tuple[list, int]:
+    """Variables ``name`` = B w + offset on ``blk`` (started at B w0 + offset) and their defining rows
+    ``name_def``; returns (variables, row count)."""
+    B = sp.csr_matrix(B)
+    y = var_list(blk, name, B @ np.asarray(w0, float) + offset)
+    return y, linear_definitions(blk, f"{name}_def", y, csr_rows(B), w, offset)
+
+
+__all__ = ["linear", "csr_rows", "var_list", "linear_definitions", "linear_observation"]
