@@ -236,11 +236,11 @@ def test_fe_full_and_reduced_reach_the_same_optimum(fe_ti_fits):
     assert full.success and reduced.success, (full.message, reduced.message)
     assert _rel(full.x, reduced.x) < 1e-4
     assert abs(full.objective - reduced.objective) <= 1e-6 * reduced.objective
-    # the grey-box NLP: parameters, the states' free dofs and one reaction per state
+    # the grey-box NLP: parameters, their copies per state, the states' free dofs and one reaction per state
     problem = full.nlp.problem
     n_states = sum(problem.points[m][0].size for m in problem.modes)
     n_free = problem.model.problem("FS")[0].n_free
-    assert full.counts["n_variables"] == 4 + n_states * (n_free + 1)
+    assert full.counts["n_variables"] == 4 + n_states * (4 + n_free + 1)
 
 
 @pytest.mark.parametrize("hessian", ["exact", "gauss-newton"])

@@ -114,14 +114,16 @@ def _report(nlp: ShearFullSpace) -> dict:
 
 
 def build_full_space(problem: ShearFitProblem, m0, *, initialize: str = "forward", formulation: str = "greybox",
-                     parameter_copies: bool = False, share_threshold: int = 8, max_tree: int = 60) -> ShearFullSpace:
+                     parameter_copies: bool = True, share_threshold: int = 8, max_tree: int = 60) -> ShearFullSpace:
     """The Pyomo model of the full-space shear fit (see the module docstring).
 
     ``initialize="forward"`` starts every state at the forward solution for ``m0`` (Newton continuation
     along each mode; lifted variables at their definitions); ``"affine"`` at the homogeneous simple shear
     u = c/L X_i e_j (which meets both plates' conditions) with zero pressure, without any forward solve;
     ``"zero"`` at the undeformed state with the prescribed plate displacement.  ``formulation``: ``greybox``
-    (states and parameters only, kernel-served equilibrium; ``parameter_copies`` per state) or ``lifted``
+    (states and parameters only, kernel-served equilibrium; ``parameter_copies`` per state, the default:
+    the shared parameter columns couple all states in the KKT factorisation, and on the Dokos N = 3 fit,
+    G = 10, the fit took about 7x more CPU time without copies) or ``lifted``
     (the pure-Pyomo cross-check; ``share_threshold``, ``max_tree``).  Built with Python's cyclic garbage
     collector paused: millions of small expression objects otherwise trigger full collections over the
     growing model (3-4x slower).
@@ -215,7 +217,7 @@ def _build(problem: ShearFitProblem, m0, initialize, formulation, builder_option
 
 def fit_full_space(problem: ShearFitProblem, m0=None, *, nlp: ShearFullSpace | None = None,
                    warm_start: FitResult | None = None, initialize: str = "forward", formulation: str = "greybox",
-                   parameter_copies: bool = False, share_threshold: int = 8, max_tree: int = 60,
+                   parameter_copies: bool = True, share_threshold: int = 8, max_tree: int = 60,
                    **solve_options: Any) -> FitResult:
     """Full-space IPOPT fit of the shear parameters (``cardiac-nlp shear fit ... --space full``).
 
