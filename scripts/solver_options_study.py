@@ -4,9 +4,10 @@
 One problem (default: FE N = 1 cube, quadrature degree 2, G = 4 Gauss points per mode, Dokos data, ho2009
 start), one IPOPT setting per unit of work:
 
-* full space (:func:`cardiac_nlp.experiments.shear.fullspace.fit_full_space`, baseline = its defaults: exact
-  Hessian, mu_strategy adaptive, MUMPS pivot order 0 without permuting scaling): limited-memory Hessian,
-  mu_strategy monotone, nlp_scaling_method, MUMPS pivot order / permuting scaling, bound_push and
+* full space (:func:`cardiac_nlp.experiments.shear.fullspace.fit_full_space`, baseline = its defaults:
+  grey-box states with parameter copies, hybrid Hessian, mu_strategy adaptive, the MUMPS settings of
+  :data:`cardiac_nlp.nlp.fullspace.FORMULATION_MUMPS_OPTIONS`): exact, Gauss-Newton and limited-memory
+  Hessians, shared parameters, the lifted formulation, mu_strategy monotone, nlp_scaling_method, MUMPS pivot order / permuting scaling, bound_push and
   bound_frac, tol, states initialised by forward solves or at zero, and a warm start: solve, perturb the
   data by 2 %, re-solve warm (previous primal and multipliers, ``warm_start_init_point``) vs cold;
 * reduced space (:func:`cardiac_nlp.nlp.minimize.minimize_ipopt`): L-BFGS vs Gauss-Newton Hessian, mu_strategy,
@@ -36,7 +37,11 @@ for _k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "CARDIA
 
 #: (id, path, options, kind) -- kind "fit" or "warm"/"cold" (perturbed-data re-solve)
 FULL_SETTINGS = [
-    ("full-baseline", {}),  # fit_full_space defaults: exact Hessian, mu adaptive, MUMPS pivot order 0
+    ("full-baseline", {}),  # fit_full_space defaults: grey-box, parameter copies, hybrid Hessian, mu adaptive
+    ("full-exact-hessian", {"hessian": "exact"}),
+    ("full-gauss-newton-hessian", {"hessian": "gauss-newton"}),
+    ("full-shared-parameters", {"parameter_copies": False}),
+    ("full-lifted", {"formulation": "lifted"}),
     ("full-mu-monotone", {"mu_strategy": "monotone"}),
     ("full-limited-memory", {"hessian": "limited-memory"}),
     ("full-scaling-none", {"nlp_scaling_method": "none"}),
@@ -48,6 +53,7 @@ FULL_SETTINGS = [
     ("full-tol-1e-6", {"tol": 1e-6}),
     ("full-tol-1e-10", {"tol": 1e-10}),
     ("full-init-zero-states", {"initialize": "zero"}),
+    ("full-init-affine-states", {"initialize": "affine"}),
     ("full-perturbed-cold", {"_kind": "cold"}),
     ("full-perturbed-warm", {"_kind": "warm"}),
 ]
@@ -85,7 +91,7 @@ def _perturbed(problem):
 
 
 #: keys of a setting that are options of the full-space fit itself, not of IPOPT
-_FULL_DRIVER_KEYS = ("hessian", "mumps_defaults", "initialize")
+_FULL_DRIVER_KEYS = ("hessian", "mumps_defaults", "initialize", "parameter_copies", "formulation")
 
 
 def run_full(setting: dict, args, x0) -> dict:
@@ -106,7 +112,8 @@ def run_full(setting: dict, args, x0) -> dict:
                  "warm_start_slack_bound_push": 1e-9, "warm_start_slack_bound_frac": 1e-9,
                  "warm_start_mult_bound_push": 1e-9, "mu_init": 1e-6}
     row = _row(fit_full_space(first.nlp.problem, None, warm_start=first, options=warm_opts,
-                              **{k: v for k, v in driver.items() if k != "initialize"}))
+                              **{k: v for k, v in driver.items()
+                                 if k not in ("initialize", "parameter_copies", "formulation")}))
     row["note"] = f"warm from the solution for the unperturbed data ({first.iterations} iterations, " \
                   f"{first.wall_s:.1f} s, not counted)"
     return row
