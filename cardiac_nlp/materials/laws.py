@@ -73,8 +73,8 @@ class HolzapfelOgden(MaterialLaw):
         I4s = _dot(s, ca.mtimes(C, s))
         I8fs = _dot(f, ca.mtimes(C, s))
         psi = _exp_term(m["a"], m["b"], I1 - 3)
-        psi += ca.if_else(I4f > 1, _exp_term(m["a_f"], m["b_f"], (I4f - 1) ** 2), 0)
-        psi += ca.if_else(I4s > 1, _exp_term(m["a_s"], m["b_s"], (I4s - 1) ** 2), 0)
+        psi += ca.if_else(I4f >= 1, _exp_term(m["a_f"], m["b_f"], (I4f - 1) ** 2), 0)
+        psi += ca.if_else(I4s >= 1, _exp_term(m["a_s"], m["b_s"], (I4s - 1) ** 2), 0)
         psi += _exp_term(m["a_fs"], m["b_fs"], I8fs ** 2)
         return psi
 
@@ -89,7 +89,7 @@ class HolzapfelOgdenTI(MaterialLaw):
         I1 = ca.trace(C)
         I4f = _dot(f, ca.mtimes(C, f))
         psi = _exp_term(m["a"], m["b"], I1 - 3)
-        psi += ca.if_else(I4f > 1, _exp_term(m["a_f"], m["b_f"], (I4f - 1) ** 2), 0)
+        psi += ca.if_else(I4f >= 1, _exp_term(m["a_f"], m["b_f"], (I4f - 1) ** 2), 0)
         return psi
 
 
@@ -153,10 +153,11 @@ def _invariant_8(a, b):
 
 
 def _tension_term(inv):
-    """a/(2b) (exp(b (I4 - 1)^2) - 1) for I4 > 1 (a fibre family that bears load in tension only)."""
+    """a/(2b) (exp(b (I4 - 1)^2) - 1) for I4 >= 1 (a fibre family that bears load in tension only; the switch
+    includes I4 = 1 like :class:`HolzapfelOgden`, so the tangent at rest has the family's stiffness)."""
     def energy(C, f, s, n, a, b):
         i4 = inv(C, f, s, n)
-        return ca.if_else(i4 > 1, _exp_term(a, b, (i4 - 1) ** 2), 0)
+        return ca.if_else(i4 >= 1, _exp_term(a, b, (i4 - 1) ** 2), 0)
     return energy
 
 
