@@ -258,8 +258,9 @@ class StateBatch:
     @staticmethod
     def _assemble(asm: SparseAssembler, element_matrices: list) -> np.ndarray:
         """Values of ``asm``'s fixed pattern (CSR order) from element matrices, without building a matrix."""
-        vals = np.concatenate([np.asarray(m).reshape(-1) for m in element_matrices])
-        return np.bincount(asm.inverse, weights=vals[asm.entry_mask], minlength=asm.nnz)
+        vals = np.concatenate([np.asarray(m, float).reshape(-1) for m in element_matrices])
+        keep = asm.positions >= 0
+        return np.bincount(asm.positions[keep], weights=vals[keep], minlength=asm.nnz)
 
     @staticmethod
     def _csr_coordinates(asm: SparseAssembler) -> tuple[np.ndarray, np.ndarray]:
