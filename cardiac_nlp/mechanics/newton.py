@@ -278,9 +278,9 @@ def _line_search(problem: MechanicsProblem, w, dw, R, rn, fac: Factorization, in
             continue
         if weights is None:
             weights = _block_weights(problem, dw)
-        n_dw = float(np.linalg.norm(weights * dw))
-        theta = float(np.linalg.norm(weights * dw_bar)) / n_dw
-        dev = float(np.linalg.norm(weights * (dw_bar - (1 - lam) * dw)))
+        n_dw = _norm(weights * dw)
+        theta = _norm(weights * dw_bar) / n_dw
+        dev = _norm(weights * (dw_bar - (1 - lam) * dw))
         mu = 0.5 * n_dw * lam * lam / dev if dev > 0 else math.inf  # Deuflhard's damping estimate
         if decrease or theta <= 1 - lam / 4:
             return _Step(w_try, lin, lam, n, dw_bar)
