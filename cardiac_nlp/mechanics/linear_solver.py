@@ -80,6 +80,7 @@ class _MKLPardiso:
     """
 
     _lib = None
+    _threads = None  # MKL_Set_Num_Threads_Local: PARDISO runs on the calling thread only (see _call)
 
     @classmethod
     def library(cls):
@@ -93,6 +94,11 @@ class _MKLPardiso:
                            ctypes.c_void_p, P(ctypes.c_int32), ctypes.c_void_p, P(ctypes.c_int32), ctypes.c_void_p,
                            ctypes.c_void_p, P(ctypes.c_int32)]
             fn.restype = None
+            local = getattr(lib, "MKL_Set_Num_Threads_Local", None)
+            if local is not None:
+                local.argtypes = [ctypes.c_int]
+                local.restype = ctypes.c_int
+            cls._threads = local
             cls._lib = fn
         return cls._lib
 
@@ -124,6 +130,17 @@ class _MKLPardiso:
         self._alive = True
 
     def _call(self, phase: int, data, b, x, nrhs: int):
+        # one MKL thread for PARDISO: its OpenMP-parallel phases crash (segmentation fault) on these tangents
+        # when MKL runs several threads (reproduced with MKL 2026.2 on 2 cores); the kernels and assembly keep
+        # their own threads
+        previous = self._threads(1) if self._threads is not None else None
+        try:
+            self._call_pardiso(phase, data, b, x, nrhs)
+        finally:
+            if previous is not None:
+                self._threads(previous)
+
+    def _call_pardiso(self, phase: int, data, b, x, nrhs: int):
         err = ctypes.c_int32(0)
         one = ctypes.c_int32(1)
         self.fn(self.pt.ctypes.data_as(ctypes.POINTER(ctypes.c_int64)), ctypes.byref(one), ctypes.byref(one),
