@@ -221,6 +221,25 @@ def _add_contraction_mesh_options(p, *, size_default: str | None) -> None:
                    help="fibre helix angle at the epicardium (deg; Paper II default -50)")
 
 
+def _write_case(ctx, name: str, options: dict, out, desc: str) -> dict:
+    """Run the writer of synthetic case ``name`` into ``out``; the progress bar opens at the first state, so
+    a case that refuses its options says so in one line."""
+    writer = _synthetic_case(name)
+    bar = None
+
+    def progress(k):
+        nonlocal bar
+        if bar is None:
+            bar = ctx.progress(desc=desc)
+        bar.update(1)
+
+    try:
+        return writer(options, out, progress)
+    finally:
+        if bar is not None:
+            bar.close()
+
+
 def synthetic_handler(args, ctx) -> dict:
     """``lv synthetic``: the case's files in ``--out``."""
     import os
@@ -228,10 +247,7 @@ def synthetic_handler(args, ctx) -> dict:
     from cardiac_nlp.nlp.result import jsonable
     from cardiac_nlp.runtime.checkpoint import atomic_write_json
 
-    writer = _synthetic_case(args.case)
-    if args.case == "stiffness" and args.noise is True:
-        raise InputError("the stiffness case needs the noise level", field="noise",
-                         fix="give the standard deviation of the strain noise, e.g. --noise 0.01")
+    _synthetic_case(args.case)  # an unknown case is refused before the output folder exists
     if args.noise not in (None, True) and not (math.isfinite(args.noise) and args.noise >= 0):
         raise InputError(f"--noise must be a number >= 0, got {args.noise}", field="noise")
     if args.case != "stiffness":
@@ -247,10 +263,8 @@ def synthetic_handler(args, ctx) -> dict:
     options["markers"] = _markers(args.markers)
     final = os.path.abspath(args.out)
     with ctx.output_dir(args.out, overwrite=args.overwrite) as out:
-        bar = ctx.progress(desc=f"synthetic {args.case}: states")
         ctx.logger.info("synthetic case %s (noise: %s, seed %d)", args.case, bool(args.noise), args.seed)
-        made = writer(options, out, lambda k: bar.update(1))
-        bar.close()
+        made = _write_case(ctx, args.case, options, out, f"synthetic {args.case}: states")
         result = {k: (final + v[len(str(out)):] if isinstance(v, str) and v.startswith(str(out)) else v)
                   for k, v in made.items()}  # paths as they are once the folder is published
         atomic_write_json(out / "synthetic.json", jsonable(result))
@@ -411,9 +425,7 @@ def fit_contraction_handler(args, ctx) -> dict:
                                                                            "alpha_epi", "mesh", "markers")}}
                 options["resolution"] = _resolution(args.resolution)
                 options["markers"] = _markers(args.markers)
-                bar = ctx.progress(desc="synthetic states")
-                made = _synthetic_case(synthetic)(options, data_dir, lambda k: bar.update(1))
-                bar.close()
+                made = _write_case(ctx, synthetic, options, data_dir, "synthetic states")
                 atomic_write_json(data_dir / "synthetic.json", jsonable(made))
             meas = load_measurements(data_dir / "strains.csv", data_dir / "volumes.csv")
             geometry = {"mesh_file": str(data_dir / "mesh.vtu"),

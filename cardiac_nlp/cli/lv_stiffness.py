@@ -122,7 +122,10 @@ def write_stiffness_synthetic(options: dict, out: Path, progress=None) -> dict:
     from cardiac_nlp.runtime.checkpoint import atomic_write_json
 
     get = options.get
-    noise = 0.0 if get("noise") in (None, True) else float(get("noise"))
+    if get("noise") is True:
+        raise InputError("the stiffness case needs the noise level", field="noise",
+                         fix="give the standard deviation of the strain noise, e.g. --noise 0.01")
+    noise = 0.0 if get("noise") is None else float(get("noise"))
     material = parse_assignments(get("material"), field_name="material") if get("material") else None
     factors = parse_assignments(get("scar_factors"), field_name="scar-factors") if get("scar_factors") else None
     pressures = _float_list(get("pressures"), "pressures") if get("pressures") else None
