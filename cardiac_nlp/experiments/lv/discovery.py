@@ -209,12 +209,7 @@ class LVPassiveModel:
         """The mechanics problem with the fibres rotated by ``fibre_offset`` degrees (one problem, fibres
         swapped at the quadrature points, so that warm starts survive a change of the angle)."""
         if self._problem is None:
-            nv = self.geom.n_vertices
-            fields = {"a": np.full(nv, self.material["a"]), "b": self.material["b"],
-                      "a_f": np.full(nv, self.material["a_f"]), "b_f": self.material["b_f"], "Ta": 0.0}
-            pb = MechanicsProblem(self.geom.mesh, self.model, fields, fibres=self.geom.fibres,
-                                  quadrature_degree=self.quadrature_degree,
-                                  **lv_boundary_conditions(spring=self.spring, pressure=0.0))
+            pb = self._mechanics(self.geom)
             self._problem, self._offset = pb, 0.0
             self.volume = CavityVolume(pb, "endo", base_point=(0.0, 0.0, 0.0))
             self.strain = RegionalStrain(pb, self.geom.segments, self.geom.directions, kind="grad_u",
@@ -224,6 +219,16 @@ class LVPassiveModel:
             pb.fibres = self.fibres_at(float(fibre_offset))
             self._offset = float(fibre_offset)
         return pb
+
+    def _mechanics(self, geom: LVGeometry) -> MechanicsProblem:
+        """The LV problem of the module docstring on ``geom`` (its fibres), unloaded, with the starting
+        material (each state sets a, a_f, the spring, the pressure and T_a)."""
+        nv = geom.n_vertices
+        fields = {"a": np.full(nv, self.material["a"]), "b": self.material["b"],
+                  "a_f": np.full(nv, self.material["a_f"]), "b_f": self.material["b_f"], "Ta": 0.0}
+        return MechanicsProblem(geom.mesh, self.model, fields, fibres=geom.fibres,
+                                quadrature_degree=self.quadrature_degree,
+                                **lv_boundary_conditions(spring=self.spring, pressure=0.0))
 
     def fibres_at(self, offset: float) -> np.ndarray:
         """Fibres (f, s, n) at the quadrature points, rotated by ``offset`` degrees."""
@@ -239,9 +244,9 @@ class LVPassiveModel:
         return s
 
     def state_inputs(self, values: Mapping, k: int) -> dict:
-        s = self.stiffness_scale(values)
+        fields = self.material_fields(values)
         last = k == self.meas.n_times - 1
-        return {"a": values["a"] * s, "a_f": values["a_f"] * s,
+        return {"a": fields["a"], "a_f": fields["a_f"],
                 "spring:base": np.array([self.spring * math.exp(float(values.get("log_spring", 0.0)))]),
                 "pressure:endo": np.array([float(self.meas.pressure_kPa[k])]),
                 "Ta": np.array([float(values.get("Ta_kPa", 0.0)) if last else 0.0])}
@@ -279,12 +284,7 @@ class LVPassiveModel:
         ref = self.unloaded_reference(values)
         offset = float(values.get("fibre_offset_deg", 0.0))
         pb_img = self.problem(offset)
-        nv = ref.n_vertices
-        fields = {"a": np.full(nv, self.material["a"]), "b": self.material["b"],
-                  "a_f": np.full(nv, self.material["a_f"]), "b_f": self.material["b_f"], "Ta": 0.0}
-        pb = MechanicsProblem(ref.mesh, self.model, fields, fibres=ref.fibres,
-                              quadrature_degree=self.quadrature_degree,
-                              **lv_boundary_conditions(spring=self.spring, pressure=0.0))
+        pb = self._mechanics(ref)
         cs = ContinuationSolver(pb, max_increment={"pressure:endo": 0.25, "Ta": 2.0}, newton=self.newton)
         first = self.state_inputs(values, 0)
         base = cs.solve({**first, "pressure:endo": np.array([float(values["p0_kPa"])]), "Ta": np.array([0.0])},
