@@ -209,8 +209,8 @@ def newton_solve(problem: MechanicsProblem, w0: np.ndarray, inputs: Inputs | Non
             if last is not None:  # Deuflhard: lambda_0 = min(1, ||dw_k-1|| ||dw_bar_k|| lambda_k-1 / (||dw_bar_k - dw_k|| ||dw_k||))
                 dw_prev, dw_bar, lam_prev = last
                 wts = _block_weights(problem, dw)
-                den = float(np.linalg.norm(wts * (dw_bar - dw))) * float(np.linalg.norm(wts * dw))
-                num = float(np.linalg.norm(wts * dw_prev)) * float(np.linalg.norm(wts * dw_bar)) * lam_prev
+                den = _norm(wts * (dw_bar - dw)) * _norm(wts * dw)
+                num = _norm(wts * dw_prev) * _norm(wts * dw_bar) * lam_prev
                 lam0 = min(1.0, max(num / den if den > 0 else 1.0, 2 * lam_prev))
             step = _line_search(problem, w, dw, R, rn, fac, inputs, opt, lam0)
             n_eval += step.evaluations
