@@ -56,6 +56,19 @@ class MaterialLaw:
                              fix=f"use {', '.join(self.parameter_names)}")
 
 
+#: I4 within this distance below 1 counts as "in tension".  At rest F = I and I4 = |f|^2 = 1 up to the rounding
+#: of the unit fibre vectors, so a plain ``I4 >= 1`` switches the fibre stiffness of the rest tangent on or off
+#: point by point at random (about 30 % off on the LV).  Newton's first step from rest then sees a stiffness the
+#: law does not have (12 instead of 10 iterations for the first 0.2 kPa of ``lv inflate``).  The energy and stress
+#: change by at most (1e-12)^2 and 1e-12 a_f.
+TENSION_ROUNDING = 1e-12
+
+
+def _in_tension(i4):
+    """The switch of a tension-only family: I4 >= 1 (``TENSION_ROUNDING`` below 1 included)."""
+    return i4 >= 1 - TENSION_ROUNDING
+
+
 def _exp_term(a, b, x):
     """a/(2b) (exp(b x) - 1), written stably for small b via expm1."""
     return a / (2 * b) * ca.expm1(b * x)
@@ -73,8 +86,8 @@ class HolzapfelOgden(MaterialLaw):
         I4s = _dot(s, ca.mtimes(C, s))
         I8fs = _dot(f, ca.mtimes(C, s))
         psi = _exp_term(m["a"], m["b"], I1 - 3)
-        psi += ca.if_else(I4f >= 1, _exp_term(m["a_f"], m["b_f"], (I4f - 1) ** 2), 0)
-        psi += ca.if_else(I4s >= 1, _exp_term(m["a_s"], m["b_s"], (I4s - 1) ** 2), 0)
+        psi += ca.if_else(_in_tension(I4f), _exp_term(m["a_f"], m["b_f"], (I4f - 1) ** 2), 0)
+        psi += ca.if_else(_in_tension(I4s), _exp_term(m["a_s"], m["b_s"], (I4s - 1) ** 2), 0)
         psi += _exp_term(m["a_fs"], m["b_fs"], I8fs ** 2)
         return psi
 
@@ -89,7 +102,7 @@ class HolzapfelOgdenTI(MaterialLaw):
         I1 = ca.trace(C)
         I4f = _dot(f, ca.mtimes(C, f))
         psi = _exp_term(m["a"], m["b"], I1 - 3)
-        psi += ca.if_else(I4f >= 1, _exp_term(m["a_f"], m["b_f"], (I4f - 1) ** 2), 0)
+        psi += ca.if_else(_in_tension(I4f), _exp_term(m["a_f"], m["b_f"], (I4f - 1) ** 2), 0)
         return psi
 
 
@@ -157,7 +170,7 @@ def _tension_term(inv):
     includes I4 = 1 like :class:`HolzapfelOgden`, so the tangent at rest has the family's stiffness)."""
     def energy(C, f, s, n, a, b):
         i4 = inv(C, f, s, n)
-        return ca.if_else(i4 >= 1, _exp_term(a, b, (i4 - 1) ** 2), 0)
+        return ca.if_else(_in_tension(i4), _exp_term(a, b, (i4 - 1) ** 2), 0)
     return energy
 
 
