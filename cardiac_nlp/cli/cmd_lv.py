@@ -21,23 +21,14 @@ from __future__ import annotations
 import json
 import math
 
-from cardiac_nlp.cli.context import add_output_options, cli_mesh_error, facet_markers, positive_int
+from cardiac_nlp.cli.context import (add_geometry_options, add_output_options, cli_mesh_error, facet_markers,
+                                     positive_int)
 from cardiac_nlp.errors import InputError, MeshError
 
 
 def _add_mesh_options(p) -> None:
-    g = p.add_argument_group("geometry")
-    g.add_argument("--mesh", metavar="FILE", help="your own tetrahedral mesh (.msh, .vtu, .xdmf) with facet "
-                                                  "markers; default: a generated ellipsoid")
-    g.add_argument("--markers", metavar="endo=T,epi=T,base=T",
-                   help="facet tags of an imported mesh when the file has no marker names")
-    g.add_argument("--fix-orientation", action="store_true",
-                   help="repair inverted tetrahedra of an imported mesh (swap two vertices of each)")
-    g.add_argument("--geometry", default="human", help="generated geometry: human or land2015 (default human)")
-    g.add_argument("--size", default="small", help="generated mesh size: small (~700 vertices), medium "
-                                                   "(~2,700), large (~10,000) (default small)")
-    g.add_argument("--alpha-endo", type=float, default=60.0, help="fibre helix angle at the endocardium (deg)")
-    g.add_argument("--alpha-epi", type=float, default=-60.0, help="fibre helix angle at the epicardium (deg)")
+    add_geometry_options(p, mesh_help="your own tetrahedral mesh (.msh, .vtu, .xdmf) with facet markers; default: "
+                                      "a generated ellipsoid")
 
 
 def _markers(text: str | None) -> dict | None:
@@ -154,6 +145,9 @@ SYNTHETIC_CASES = {
                   "Paper III: image loaded at the first pressure, homogeneous (§4.3.1) or with --scar"),
 }
 
+#: the synthetic cases whose measurements ``lv fit-contraction --synthetic`` fits
+CONTRACTION_CASES = ("contraction", "dyssynchronous")
+
 
 def _synthetic_case(name: str):
     import importlib
@@ -202,23 +196,10 @@ def _geometry_options(args) -> dict:
 
 
 def _add_contraction_mesh_options(p, *, size_default: str | None) -> None:
-    g = p.add_argument_group("geometry")
-    g.add_argument("--mesh", metavar="FILE", help="your own tetrahedral mesh (.msh, .vtu, .xdmf) with facet "
-                                                  "markers endo, epi, base; default: a generated ellipsoid")
-    g.add_argument("--markers", metavar="endo=T,epi=T,base=T",
-                   help="facet tags of an imported mesh when the file has no marker names")
-    g.add_argument("--fix-orientation", action="store_true",
-                   help="repair inverted tetrahedra of an imported mesh (swap two vertices of each)")
-    g.add_argument("--geometry", default=None, help="generated geometry: human (default) or land2015")
-    g.add_argument("--size", default=size_default,
-                   help="generated mesh size: small (~700 vertices), medium (~2,700), large (~10,000)"
-                        + (f" (default {size_default})" if size_default else " (default: the case's)"))
-    g.add_argument("--resolution", metavar="NL,NC,NT", default=None,
-                   help="generated mesh rings apex-base, vertices per ring, wall layers (overrides --size)")
-    g.add_argument("--alpha-endo", type=float, default=None,
-                   help="fibre helix angle at the endocardium (deg; Paper II default 40)")
-    g.add_argument("--alpha-epi", type=float, default=None,
-                   help="fibre helix angle at the epicardium (deg; Paper II default -50)")
+    add_geometry_options(p, mesh_help="your own tetrahedral mesh (.msh, .vtu, .xdmf) with facet markers endo, epi, "
+                                      "base; default: a generated ellipsoid",
+                         geometry=None, size=size_default, resolution=True, alpha_endo=None, alpha_epi=None,
+                         alpha_note=("; Paper II: 40", "; Paper II: -50"))
 
 
 def _write_case(ctx, name: str, options: dict, out, desc: str) -> dict:
@@ -401,6 +382,9 @@ def fit_contraction_handler(args, ctx) -> dict:
     synthetic = args.synthetic
     if synthetic:
         _synthetic_case(synthetic)
+        if synthetic not in CONTRACTION_CASES:
+            raise InputError(f"the synthetic case '{synthetic}' has no contraction to fit", field="synthetic",
+                             fix=f"use {' or '.join(CONTRACTION_CASES)} (the stiffness case: 'lv fit-stiffness')")
     elif not (args.strains and args.volumes):
         raise InputError("no measurements given", field="strains/volumes",
                          fix="pass --strains CSV and --volumes CSV (or --synthetic contraction)")

@@ -464,6 +464,36 @@ def facet_markers(text: str | None) -> dict | None:
         raise InputError(exc.problem, field="markers", fix="write e.g. --markers endo=30,epi=40,base=10") from None
 
 
+def add_geometry_options(parser: argparse.ArgumentParser, *, mesh_help: str, mesh_required: bool = False,
+                         generated: bool = True, geometry: str | None = "human", size: str | None = "small",
+                         resolution: bool = False, alpha_endo: float | None = 60.0, alpha_epi: float | None = -60.0,
+                         alpha_note: tuple[str, str] = ("", "")) -> None:
+    """The LV geometry group of a command: ``--mesh``, ``--markers``, ``--fix-orientation``, the generated
+    ellipsoid (``--geometry``, ``--size``, optionally ``--resolution``; unless ``generated`` is False) and the
+    rule-based fibre angles (``alpha_note``: text after each angle's default).  A default of None means "the
+    experiment's own" (said in the help)."""
+    g = parser.add_argument_group("geometry")
+    g.add_argument("--mesh", metavar="FILE", required=mesh_required, help=mesh_help)
+    g.add_argument("--markers", metavar="endo=T,epi=T,base=T",
+                   help="facet tags of an imported mesh when the file has no marker names")
+    g.add_argument("--fix-orientation", action="store_true",
+                   help="repair inverted tetrahedra of an imported mesh (swap two vertices of each)")
+    if generated:
+        g.add_argument("--geometry", default=geometry,
+                       help=f"generated geometry: human or land2015 (default {geometry or 'human'})")
+        size_default = f"default {size}" if size else "default: the case's"
+        g.add_argument("--size", default=size, help="generated mesh size: small (~700 vertices), medium (~2,700), "
+                                                    f"large (~10,000) ({size_default})")
+        if resolution:
+            g.add_argument("--resolution", metavar="NL,NC,NT", default=None,
+                           help="generated mesh rings apex-base, vertices per ring, wall layers (overrides --size)")
+    for name, value, wall, note in (("--alpha-endo", alpha_endo, "endocardium", alpha_note[0]),
+                                    ("--alpha-epi", alpha_epi, "epicardium", alpha_note[1])):
+        default = f"default {value:g}" if value is not None else "default: the case's"
+        g.add_argument(name, type=float, default=value,
+                       help=f"rule-based fibre helix angle at the {wall} (deg, {default}{note})")
+
+
 #: the command line's wording of the mesh repairs that :func:`cardiac_nlp.mesh.io.read_mesh` takes as keywords
 CLI_REMEDIES = {
     "marker_names": "name the facet groups in the file (gmsh physical names), or pass "

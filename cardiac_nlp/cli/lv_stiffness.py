@@ -23,8 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
-from cardiac_nlp.cli.context import (add_output_options, add_parallel_options, cli_mesh_error, facet_markers,
-                                     positive_int, run_settings)
+from cardiac_nlp.cli.context import (add_geometry_options, add_output_options, add_parallel_options, cli_mesh_error,
+                                     facet_markers, positive_int, run_settings)
 from cardiac_nlp.errors import InputError, MeshError
 from cardiac_nlp.experiments.lv.stiffness import DEFAULT_SPRING
 
@@ -70,27 +70,6 @@ def _names(text: str, field: str) -> list[str]:
     if not names:
         raise InputError("no parameter named", field=field, fix="e.g. --fit a,af")
     return names
-
-
-def _add_geometry_options(p, *, mesh_required: bool) -> None:
-    g = p.add_argument_group("geometry")
-    if mesh_required:
-        g.add_argument("--mesh", metavar="MESH", required=True,
-                       help="the image mesh (.vtu/.xdmf/.msh) with endo/epi/base facet markers; fibres from its "
-                            "'fibre'/'sheet' arrays when present, else rule-based")
-    else:
-        g.add_argument("--mesh", metavar="FILE", help="your own zero-pressure mesh as the truth (default: a "
-                                                      "generated ellipsoid)")
-        g.add_argument("--geometry", default="human", help="generated geometry: human or land2015 (default human)")
-        g.add_argument("--size", default="small", help="generated mesh size: small (~700 vertices, default), "
-                                                       "medium, large")
-    g.add_argument("--markers", metavar="endo=T,epi=T,base=T", help="facet tags when the file has no names")
-    g.add_argument("--fix-orientation", action="store_true",
-                   help="repair inverted tetrahedra of the mesh file (swap two vertices of each)")
-    g.add_argument("--alpha-endo", type=float, default=40.0,
-                   help="rule-based fibre helix angle at the endocardium (deg, default 40 as in Paper III)")
-    g.add_argument("--alpha-epi", type=float, default=-50.0,
-                   help="rule-based fibre helix angle at the epicardium (deg, default -50)")
 
 
 def _markers(text):
@@ -297,7 +276,10 @@ def register_fit_stiffness(sub) -> argparse.ArgumentParser:
     p = sub.add_parser("fit-stiffness", help="fit stiffness fields a, b, a_f, b_f to segment strains (Paper III), "
                                              "optionally with the unloaded geometry (Algorithm 2)",
                        description=FIT_DESCRIPTION)
-    _add_geometry_options(p, mesh_required=True)
+    add_geometry_options(p, mesh_required=True, generated=False, alpha_endo=40.0, alpha_epi=-50.0,
+                         alpha_note=(" as in Paper III", " as in Paper III"),
+                         mesh_help="the image mesh (.vtu/.xdmf/.msh) with endo/epi/base facet markers; fibres from "
+                                   "its 'fibre'/'sheet' arrays when present, else rule-based")
     p.add_argument("--fibres", default="auto", choices=("auto", "file", "rule"),
                    help="fibres of the image mesh: from its arrays (file), rule-based (rule), or file when "
                         "present (auto, default)")
