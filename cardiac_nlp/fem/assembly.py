@@ -94,6 +94,12 @@ class SparseAssembler:
         return self.csr(data)
 
 
+def compact_index(values, bound: int) -> np.ndarray:
+    """``values`` as int32 when every index of the range they live in (``0 .. bound - 1``) fits, else int64:
+    halves the index arrays of large sparse structures.  Products of such indices need an int64 cast first."""
+    return np.asarray(values, np.int32 if bound < 2 ** 31 else np.int64)
+
+
 def scatter_vector(dofs: np.ndarray, element_vectors: np.ndarray, n: int) -> np.ndarray:
     """Sum element vectors (ne, nloc) into a global vector of length n."""
     return np.bincount(dofs.ravel(), weights=element_vectors.ravel(), minlength=n)

@@ -34,7 +34,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..errors import InputError
-from ..fem.assembly import SparseAssembler
+from ..fem.assembly import SparseAssembler, compact_index
 from ..fem.geometry import FacetQuadrature
 from . import forms
 from .problem import Inputs, MechanicsProblem
@@ -210,12 +210,16 @@ class StateBatch:
         nf = self.n_free
         self.n_columns = K * nf + K * n_m
         k = np.arange(K)[:, None]
-        self._eq_rows = (k * nf + r1[None, :]).ravel()
-        self._eq_cols = self._global_columns(c1[None, :], k).ravel()
-        self.hessian_rows = self._global_columns(hr[None, :], k).ravel()
-        self.hessian_cols = self._global_columns(hc[None, :], k).ravel()
-        swap = self.hessian_rows < self.hessian_cols  # m columns of state k come after all states' w
-        self.hessian_rows[swap], self.hessian_cols[swap] = self.hessian_cols[swap], self.hessian_rows[swap]
+        eq_rows = (k * nf + r1[None, :]).ravel()
+        eq_cols = self._global_columns(c1[None, :], k).ravel()
+        #: the first ``n_eq_entries`` Jacobian entries are the free rows', the rest the functionals'
+        self.n_eq_entries = eq_rows.size
+        hrows = self._global_columns(hr[None, :], k).ravel()
+        hcols = self._global_columns(hc[None, :], k).ravel()
+        # lower triangle: m columns of state k come after all states' w
+        self.hessian_rows = compact_index(np.maximum(hrows, hcols), self.n_columns)
+        self.hessian_cols = compact_index(np.minimum(hrows, hcols), self.n_columns)
+        del hrows, hcols
 
         # functionals: their support cells and facets, one assembler for all of them
         self.n_functionals = len(functionals)
@@ -251,9 +255,9 @@ class StateBatch:
             self._E = sp.csr_matrix(E.reshape(self.n_functionals, K * n_dofs))
         else:
             self._fun_rows = self._fun_cols = np.zeros(0, np.int64)
-        self.jacobian_rows = np.concatenate([self._eq_rows, self._fun_rows])
-        self.jacobian_cols = np.concatenate([self._eq_cols, self._fun_cols])
         self.n_rows = K * nf + self.n_functionals
+        self.jacobian_rows = compact_index(np.concatenate([eq_rows, self._fun_rows]), self.n_rows)
+        self.jacobian_cols = compact_index(np.concatenate([eq_cols, self._fun_cols]), self.n_columns)
 
     @staticmethod
     def _assemble(asm: SparseAssembler, element_matrices: list) -> np.ndarray:

@@ -38,7 +38,7 @@ import scipy.sparse as sp
 from pyomo.contrib.pynumero.interfaces.external_grey_box import ExternalGreyBoxBlock, ExternalGreyBoxModel
 
 from ..errors import InputError
-from ..fem.assembly import SparseAssembler
+from ..fem.assembly import SparseAssembler, compact_index
 from ..mechanics.problem import MechanicsProblem
 from ..mechanics.state_batch import StateBatch
 from .pyomo_linear import linear_observation, var_list
@@ -246,8 +246,9 @@ class EquilibriumGreyBox(ExternalGreyBoxModel):
         self.n_in = K * n_dofs + len(self.control_vars)
         # batch column -> input position
         free = pb.free
-        self.colmap = np.concatenate([(np.arange(K)[:, None] * n_dofs + free[None, :]).ravel(), m_index.ravel()])
-        n_eq_entries = batch._eq_rows.size
+        self.colmap = compact_index(np.concatenate([(np.arange(K)[:, None] * n_dofs + free[None, :]).ravel(),
+                                                    m_index.ravel()]), self.n_in)
+        n_eq_entries = batch.n_eq_entries
         self._jac_eq = (batch.jacobian_rows[:n_eq_entries], self.colmap[batch.jacobian_cols[:n_eq_entries]])
         self._n_eq_entries = n_eq_entries
         # outputs: reactions are the batch's functionals (in order), volumes are evaluated here
@@ -257,7 +258,7 @@ class EquilibriumGreyBox(ExternalGreyBoxModel):
             if o.kind == "reaction":
                 reaction_rank[len(reaction_rank)] = i
         fun_rows = batch.jacobian_rows[n_eq_entries:] - K * nf
-        out_rows = [np.array([reaction_rank[r] for r in fun_rows.tolist()], dtype=np.int64)]
+        out_rows = [compact_index([reaction_rank[r] for r in fun_rows.tolist()], len(self.outputs))]
         out_cols = [self.colmap[batch.jacobian_cols[n_eq_entries:]]]
         self._volumes = []
         free_mask = pb.free_mask
@@ -273,12 +274,13 @@ class EquilibriumGreyBox(ExternalGreyBoxModel):
             lower = hr >= hc
             base = o.state * n_dofs
             self._volumes.append((i, o, dofs, asm, lower, base + hr[lower], base + hc[lower]))
-            out_rows.append(np.full(dofs.size, i))
-            out_cols.append(base + dofs)
+            out_rows.append(compact_index(np.full(dofs.size, i), len(self.outputs)))
+            out_cols.append(compact_index(base + dofs, self.n_in))
         self._jac_out = (np.concatenate(out_rows), np.concatenate(out_cols))
         hr, hc = self.colmap[batch.hessian_rows], self.colmap[batch.hessian_cols]
-        rows = [np.maximum(hr, hc)] + [v[5] for v in self._volumes]
-        cols = [np.minimum(hr, hc)] + [v[6] for v in self._volumes]
+        rows = [np.maximum(hr, hc)] + [compact_index(v[5], self.n_in) for v in self._volumes]
+        cols = [np.minimum(hr, hc)] + [compact_index(v[6], self.n_in) for v in self._volumes]
+        del hr, hc
         self._hess = (np.concatenate(rows), np.concatenate(cols))
         self._u = np.zeros(self.n_in)
         self._lam_eq = np.zeros(K * nf)

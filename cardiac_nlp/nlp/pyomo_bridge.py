@@ -26,6 +26,7 @@ from pyomo.core.base.constraint import Constraint
 from pyomo.core.base.objective import Objective
 
 from cardiac_nlp.errors import InputError
+from cardiac_nlp.fem.assembly import compact_index
 from cardiac_nlp.nlp.pyomo_greybox import GreyBoxRows, greybox_block_type
 from cardiac_nlp.nlp.pyomo_templates import (CompiledRows, TemplateCollector, VariableIndex,
                                               scatter_add)
@@ -195,7 +196,7 @@ class PyomoNLP:
         if getattr(self, "_objective_hessian_maps", None) is None:
             rows, cols = self._objective_rows.hessian_entry_structure()
             n = max(self.n, 1)
-            unique_keys, position = np.unique(rows * n + cols, return_inverse=True)
+            unique_keys, position = np.unique(rows.astype(np.int64) * n + cols, return_inverse=True)
             self._objective_hessian_maps = (unique_keys // n, unique_keys % n, position)
         rows, cols, _ = self._objective_hessian_maps
         return rows, cols
@@ -258,13 +259,15 @@ class PyomoNLP:
             objective_rows, objective_cols = self._objective_rows.hessian_entry_structure()
             constraint_rows, constraint_cols = self._constraint_rows.hessian_entry_structure()
             greybox_rows, greybox_cols = self.greybox.hessian_structure()
-            keys = np.concatenate([objective_rows * self.n + objective_cols,
-                                   constraint_rows * self.n + constraint_cols,
-                                   greybox_rows * self.n + greybox_cols])
+            keys = np.concatenate([objective_rows.astype(np.int64) * self.n + objective_cols,
+                                   constraint_rows.astype(np.int64) * self.n + constraint_cols,
+                                   greybox_rows.astype(np.int64) * self.n + greybox_cols])
             unique_keys, position = np.unique(keys, return_inverse=True)
+            del keys
+            position = compact_index(position, unique_keys.size)
             n = max(self.n, 1)
             n_obj, n_con = objective_rows.size, constraint_rows.size
-            self._hessian_maps = (unique_keys // n, unique_keys % n,
+            self._hessian_maps = (compact_index(unique_keys // n, n), compact_index(unique_keys % n, n),
                                   position[:n_obj], position[n_obj:n_obj + n_con])
             self._greybox_hessian_map = position[n_obj + n_con:]
         return self._hessian_maps

@@ -30,6 +30,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from cardiac_nlp.errors import InputError
+from cardiac_nlp.fem.assembly import compact_index
 
 
 def greybox_block_type():
@@ -49,27 +50,38 @@ def _coo(matrix, shape) -> sp.coo_matrix:
     return m
 
 
-def _pattern(rows_cols, shape) -> sp.coo_matrix:
-    rows, cols = (np.asarray(a, np.int64) for a in rows_cols)
-    return sp.coo_matrix((np.zeros(rows.size), (rows, cols)), shape=shape)
+def _pattern(rows_cols, shape) -> "_FixedStructure":
+    rows, cols = (np.asarray(a) for a in rows_cols)
+    return _FixedStructure(rows, cols, shape[1])
 
 
 class _FixedStructure:
-    """Maps the entries of a model's COO matrices onto the structure seen at the start."""
+    """Maps the entries of a model's COO matrices onto the structure seen at the start.
 
-    def __init__(self, matrix: sp.coo_matrix):
-        self.row = np.asarray(matrix.row).copy()
-        self.col = np.asarray(matrix.col).copy()
-        self._ncols = matrix.shape[1]
-        keys = self.row.astype(np.int64) * self._ncols + self.col
-        self._sorted = np.argsort(keys, kind="stable")
-        self._keys = keys[self._sorted]
+    The (row, col) arrays are kept as given (a model's declared structure is not copied); the sorted keys
+    that map a differently ordered matrix are built on the first such matrix only, so a model returning its
+    declared order costs no index memory beyond its own arrays.
+    """
+
+    def __init__(self, row, col, ncols: int):
+        self.row, self.col = row, col
+        self._ncols = ncols
+        self._sorted = self._keys = None
+        self.keep: np.ndarray | None = None  # entries whose columns are not fixed inputs (None: all)
+
+    @classmethod
+    def of(cls, matrix: sp.coo_matrix) -> "_FixedStructure":
+        return cls(np.asarray(matrix.row).copy(), np.asarray(matrix.col).copy(), matrix.shape[1])
 
     def data(self, matrix: sp.coo_matrix) -> np.ndarray:
         """``matrix``'s values in start-structure order (duplicates summed)."""
         if matrix.row is self.row or (matrix.row.shape == self.row.shape and np.array_equal(matrix.row, self.row)
                                       and np.array_equal(matrix.col, self.col)):
             return np.asarray(matrix.data, float)
+        if self._keys is None:
+            keys = self.row.astype(np.int64) * self._ncols + self.col
+            self._sorted = np.argsort(keys, kind="stable")
+            self._keys = keys[self._sorted]
         keys = matrix.row.astype(np.int64) * self._ncols + matrix.col
         pos = np.searchsorted(self._keys, keys)
         pos = np.minimum(pos, self._keys.size - 1)
@@ -79,6 +91,15 @@ class _FixedStructure:
         out = np.zeros(self.row.size)
         np.add.at(out, self._sorted[pos], np.asarray(matrix.data, float))
         return out
+
+
+def _kept(mask: np.ndarray) -> np.ndarray | None:
+    """Positions of the True entries of ``mask``, or None when all are (no copy needed)."""
+    return None if mask.all() else np.flatnonzero(mask)
+
+
+def _take(values: np.ndarray, keep: np.ndarray | None) -> np.ndarray:
+    return values if keep is None else values[keep]
 
 
 @dataclass
@@ -119,8 +140,9 @@ class GreyBoxRows:
             if any(v.fixed for v in outputs):
                 raise InputError(f"an output of the grey-box block {blk.name} is fixed", field=blk.name,
                                  fix="constrain outputs with constraints, not by fixing them")
-            in_cols = np.array([-1 if v.fixed else variable_index.column(v) for v in inputs], dtype=np.int64)
-            out_cols = np.array([variable_index.column(v) for v in outputs], dtype=np.int64)
+            in_cols = [-1 if v.fixed else variable_index.column(v) for v in inputs]
+            out_cols = [variable_index.column(v) for v in outputs]
+            in_cols, out_cols = (compact_index(c, len(variable_index)) for c in (in_cols, out_cols))
             n_eq, n_out = model.n_equality_constraints(), model.n_outputs()
             self.blocks.append(_Block(blk, model, inputs, outputs, in_cols, out_cols, row, n_eq, n_out))
             row += n_eq + n_out
@@ -140,33 +162,32 @@ class GreyBoxRows:
             keep_col = b.input_cols >= 0
             declared = b.model.jacobian_structure() if hasattr(b.model, "jacobian_structure") else None
             if b.n_eq:
-                J = (_pattern(declared[0], (b.n_eq, n_in)) if declared is not None
-                     else _coo(b.model.evaluate_jacobian_equality_constraints(), (b.n_eq, n_in)))
-                b.jac_eq = _FixedStructure(J)
-                k = keep_col[b.jac_eq.col]
-                jr.append(b.row0 + b.jac_eq.row[k])
-                jc.append(b.input_cols[b.jac_eq.col[k]])
+                b.jac_eq = (_pattern(declared[0], (b.n_eq, n_in)) if declared is not None else _FixedStructure.of(
+                    _coo(b.model.evaluate_jacobian_equality_constraints(), (b.n_eq, n_in))))
+                b.jac_eq.keep = _kept(keep_col[b.jac_eq.col])
+                jr.append(b.row0 + _take(b.jac_eq.row, b.jac_eq.keep))
+                jc.append(b.input_cols[_take(b.jac_eq.col, b.jac_eq.keep)])
             if b.n_out:
-                J = (_pattern(declared[1], (b.n_out, n_in)) if declared is not None
-                     else _coo(b.model.evaluate_jacobian_outputs(), (b.n_out, n_in)))
-                b.jac_out = _FixedStructure(J)
-                k = keep_col[b.jac_out.col]
-                jr.append(b.row0 + b.n_eq + b.jac_out.row[k])
-                jc.append(b.input_cols[b.jac_out.col[k]])
-                jr.append(b.row0 + b.n_eq + np.arange(b.n_out))
+                b.jac_out = (_pattern(declared[1], (b.n_out, n_in)) if declared is not None else _FixedStructure.of(
+                    _coo(b.model.evaluate_jacobian_outputs(), (b.n_out, n_in))))
+                b.jac_out.keep = _kept(keep_col[b.jac_out.col])
+                jr.append(b.row0 + b.n_eq + _take(b.jac_out.row, b.jac_out.keep))
+                jc.append(b.input_cols[_take(b.jac_out.col, b.jac_out.keep)])
+                jr.append(compact_index(b.row0 + b.n_eq + np.arange(b.n_out), b.row0 + b.n_eq + b.n_out))
                 jc.append(b.output_cols)
             b.hess = []
             if hasattr(b.model, "hessian_structure") and hasattr(b.model, "evaluate_hessian_lagrangian"):
                 hessians = [("lagrangian", _pattern(b.model.hessian_structure(), (n_in, n_in)))]
             else:
-                hessians = self._hessians(b, np.ones(b.n_eq), np.ones(b.n_out))
-            for kind, H in hessians:
-                st = _FixedStructure(_coo(H, (n_in, n_in)))
+                hessians = [(kind, _FixedStructure.of(_coo(H, (n_in, n_in))))
+                            for kind, H in self._hessians(b, np.ones(b.n_eq), np.ones(b.n_out))]
+            for kind, st in hessians:
                 b.hess.append((st, kind))
-                k = keep_col[st.row] & keep_col[st.col]
-                r, c = b.input_cols[st.row[k]], b.input_cols[st.col[k]]
+                st.keep = _kept(keep_col[st.row] & keep_col[st.col])
+                r, c = b.input_cols[_take(st.row, st.keep)], b.input_cols[_take(st.col, st.keep)]
                 hr.append(np.maximum(r, c))
                 hc.append(np.minimum(r, c))
+                del r, c
         empty = np.zeros(0, dtype=np.int64)
         self._jac_rows = np.concatenate(jr) if jr else empty
         self._jac_cols = np.concatenate(jc) if jc else empty
@@ -223,13 +244,12 @@ class GreyBoxRows:
         parts = []
         for b in self.blocks:
             self._set_inputs(b, x)
-            keep_col = b.input_cols >= 0
             if b.n_eq:
                 J = _coo(b.model.evaluate_jacobian_equality_constraints(), (b.n_eq, len(b.inputs)))
-                parts.append(b.jac_eq.data(J)[keep_col[b.jac_eq.col]])
+                parts.append(_take(b.jac_eq.data(J), b.jac_eq.keep))
             if b.n_out:
                 J = _coo(b.model.evaluate_jacobian_outputs(), (b.n_out, len(b.inputs)))
-                parts.append(b.jac_out.data(J)[keep_col[b.jac_out.col]])
+                parts.append(_take(b.jac_out.data(J), b.jac_out.keep))
                 parts.append(-np.ones(b.n_out))
         return np.concatenate(parts) if parts else np.zeros(0)
 
@@ -241,10 +261,9 @@ class GreyBoxRows:
             r = b.row0 - self.row0
             lam_eq = np.asarray(lam[r:r + b.n_eq], float)
             lam_out = np.asarray(lam[r + b.n_eq:r + b.n_eq + b.n_out], float)
-            keep_col = b.input_cols >= 0
             for (st, kind), (_, H) in zip(b.hess, self._hessians(b, lam_eq, lam_out)):
                 H = _coo(H, (len(b.inputs), len(b.inputs)))
-                parts.append(st.data(H)[keep_col[st.row] & keep_col[st.col]])
+                parts.append(_take(st.data(H), st.keep))
         return np.concatenate(parts) if parts else np.zeros(0)
 
     # -- solution ----------------------------------------------------------------------------------
