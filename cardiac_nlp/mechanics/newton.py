@@ -83,6 +83,12 @@ class NewtonOptions:
     #: best state and continues monotonically; 0 = monotone
     watchdog: int = 3
     watchdog_growth: float = 1e4
+    #: solve K dw = -R by GMRES preconditioned with the last factorisation (of this solve, or the one handed
+    #: in by the continuation) instead of refactorising, while GMRES reaches ``krylov_rtol`` within
+    #: ``krylov_max_iter`` iterations; otherwise (and whenever no factorisation is at hand) factorise K
+    reuse_factorization: bool = True
+    krylov_rtol: float = 1e-13
+    krylov_max_iter: int = 20
 
     def __post_init__(self):
         if self.merit not in MERITS:
@@ -101,6 +107,9 @@ class NewtonResult:
     evaluations: int = 0
     damping: list = field(default_factory=list)
     linearization: Linearization | None = field(default=None, repr=False)
+    #: numeric factorisations done, and Newton steps solved by GMRES with an earlier factorisation
+    factorizations: int = 0
+    krylov_steps: int = 0
 
     @property
     def tangent(self):
@@ -134,8 +143,40 @@ def _block_weights(problem: MechanicsProblem, dw: np.ndarray) -> np.ndarray:
     return wts
 
 
+class _KrylovSolver:
+    """Solves with the current tangent K by GMRES, preconditioned with the factorisation ``fac`` of an earlier
+    tangent (``solve`` raises SolverError when GMRES misses ``rtol`` within ``max_iter`` iterations)."""
+
+    def __init__(self, K, fac: Factorization, rtol: float, max_iter: int):
+        self.K, self.fac, self.rtol, self.max_iter = K, fac, rtol, max_iter
+        self.iterations = 0
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        import scipy.sparse.linalg as spla
+
+        b = np.asarray(b, float)
+        nb = float(np.linalg.norm(b))
+        if nb == 0.0:
+            return np.zeros_like(b)
+        M = spla.LinearOperator(self.K.shape, matvec=self.fac.solve, dtype=float)
+        x0 = self.fac.solve(b)  # the lagged Newton step itself
+        count = [0]
+        x, info = spla.gmres(self.K, b, x0=x0, M=M, rtol=self.rtol, atol=0.0, restart=self.max_iter, maxiter=1,
+                             callback=lambda _: count.__setitem__(0, count[0] + 1), callback_type="pr_norm")
+        self.iterations = count[0]
+        rel = float(np.linalg.norm(b - self.K @ x)) / nb
+        if not np.all(np.isfinite(x)) or rel > 10 * self.rtol:
+            raise SolverError(f"GMRES with the lagged factorisation: relative residual {rel:.1e} after "
+                              f"{count[0]} iterations")
+        return x
+
+
 def newton_solve(problem: MechanicsProblem, w0: np.ndarray, inputs: Inputs | None = None,
-                 options: NewtonOptions | None = None) -> NewtonResult:
+                 options: NewtonOptions | None = None, *, factorization: Factorization | None = None
+                 ) -> NewtonResult:
+    """Newton's method from ``w0`` at ``inputs`` (module docstring).  ``factorization``: of a nearby tangent
+    (e.g. the last one of the previous continuation step), the preconditioner of the first GMRES solve when
+    ``options.reuse_factorization``."""
     opt = options or NewtonOptions()
     inputs = inputs or problem.inputs
     free = problem.free
@@ -164,6 +205,10 @@ def newton_solve(problem: MechanicsProblem, w0: np.ndarray, inputs: Inputs | Non
     if not np.isfinite(rn) or lin.min_jacobian <= 0:
         return NewtonResult(w, False, it, rn, history, fac, n_eval, damping)
     tol = max(opt.atol, opt.rtol * r0)
+    # preconditioner of the GMRES steps: the lifted step's factorisation, else the one handed in
+    lagged = (fac or factorization) if opt.reuse_factorization else None
+    n_fact, n_krylov = (1 if fac is not None else 0), 0
+    step_solver = None
     last = None  # (dw, dw_bar, lambda) of a damped previous iteration, for the a-priori damping estimate
     watchdog = opt.watchdog if opt.line_search else 0
     best = (w, rn)  # the watchdog's reference: the state with the smallest residual so far
@@ -178,14 +223,34 @@ def newton_solve(problem: MechanicsProblem, w0: np.ndarray, inputs: Inputs | Non
             n_eval += 1
             R, rn = lin.residual, best[1]
             watchdog, relaxed, last = 0, 0, None
-        try:
-            fac = factorize(lin.tangent(), opt.linear_solver, symmetric=problem.symmetric_tangent)
-            dw = -fac.solve(R)
-        except SolverError as exc:
-            log.debug("linear solve failed: %s", exc)
-            return NewtonResult(w, False, it, rn, history, fac, n_eval, damping)
+        K = lin.tangent()
+        dw = None
+        if lagged is not None and lagged.current:
+            solver = _KrylovSolver(K, lagged, opt.krylov_rtol, opt.krylov_max_iter)
+            try:
+                dw = -solver.solve(R)
+                fac, step_solver = lagged, solver
+                n_krylov += 1
+                if solver.iterations > opt.krylov_max_iter // 2:
+                    lagged = None  # the tangent has moved away from the factorised one: refactorise next time
+            except SolverError as exc:
+                log.debug("%s: refactorising", exc)
+                dw = None
+        if dw is None:
+            try:
+                fac = factorize(K, opt.linear_solver, symmetric=problem.symmetric_tangent)
+                n_fact += 1
+                step_solver = fac
+                dw = -fac.solve(R)
+            except SolverError as exc:
+                log.debug("linear solve failed: %s", exc)
+                return NewtonResult(w, False, it, rn, history, fac, n_eval, damping, factorizations=n_fact,
+                                    krylov_steps=n_krylov)
+            if opt.reuse_factorization:
+                lagged = fac
         if not np.all(np.isfinite(dw)):
-            return NewtonResult(w, False, it, rn, history, fac, n_eval, damping)
+            return NewtonResult(w, False, it, rn, history, fac, n_eval, damping, factorizations=n_fact,
+                                krylov_steps=n_krylov)
         lin.release_point_data()
         step = None
         entered = False
@@ -212,10 +277,11 @@ def newton_solve(problem: MechanicsProblem, w0: np.ndarray, inputs: Inputs | Non
                 den = _norm(wts * (dw_bar - dw)) * _norm(wts * dw)
                 num = _norm(wts * dw_prev) * _norm(wts * dw_bar) * lam_prev
                 lam0 = min(1.0, max(num / den if den > 0 else 1.0, 2 * lam_prev))
-            step = _line_search(problem, w, dw, R, rn, fac, inputs, opt, lam0)
+            step = _line_search(problem, w, dw, R, rn, step_solver, inputs, opt, lam0)
             n_eval += step.evaluations
             if step.linearization is None:
-                return NewtonResult(w, False, it, rn, history, fac, n_eval, damping)
+                return NewtonResult(w, False, it, rn, history, fac, n_eval, damping, factorizations=n_fact,
+                                    krylov_steps=n_krylov)
         lam = step.lam
         damping.append(lam)
         w, lin = step.w, step.linearization
@@ -228,7 +294,8 @@ def newton_solve(problem: MechanicsProblem, w0: np.ndarray, inputs: Inputs | Non
             relaxed += 1
         last = (dw, step.dw_bar, lam) if lam < 1.0 and step.dw_bar is not None else None
     converged = rn <= tol
-    return NewtonResult(w, converged, it, rn, history, fac, n_eval, damping, linearization=lin)
+    return NewtonResult(w, converged, it, rn, history, fac, n_eval, damping, linearization=lin,
+                        factorizations=n_fact, krylov_steps=n_krylov)
 
 
 @dataclass
@@ -240,7 +307,7 @@ class _Step:
     dw_bar: np.ndarray | None = None  # simplified Newton correction at the accepted state, if computed
 
 
-def _line_search(problem: MechanicsProblem, w, dw, R, rn, fac: Factorization, inputs, opt: NewtonOptions,
+def _line_search(problem: MechanicsProblem, w, dw, R, rn, fac, inputs, opt: NewtonOptions,
                  lam0: float) -> _Step:
     """Shorten the Newton step dw until the trial state is admissible and (with a line search) acceptable."""
     free = problem.free
@@ -381,6 +448,12 @@ class ContinuationSolver:
         self.stats = {"solves": 0, "newton_iterations": 0, "steps": 0, "halvings": 0, "cache_hits": 0,
                       "predictions": 0}
 
+    def _held(self, w_start) -> Factorization | None:
+        """The last factorisation if ``w_start`` is the state the last solve returned (else None)."""
+        if self.last is not None and w_start is not None and self.last.w is w_start:
+            return self.last.factorization
+        return None
+
     def _remember(self, inputs, w):
         key = _input_key(inputs)
         self.cache[key] = w.copy()
@@ -429,15 +502,13 @@ class ContinuationSolver:
         cached = self.lookup(goal)
         if cached is not None:
             self.stats["cache_hits"] += 1
-            res = newton_solve(pb, cached, goal, self.newton)
+            res = newton_solve(pb, cached, goal, self.newton, factorization=self._held(w_start))
             if res.converged:
                 self.last = res
                 pb.inputs = goal
                 return res
         # Newton's last factorisation belongs to w only if w is the state that solve returned
-        fac = None
-        if self.last is not None and w_start is not None and self.last.w is w_start:
-            fac = self.last.factorization
+        fac = self._held(w_start)
         M = self.n_increments(start, goal)
         s, ds = 0.0, 1.0 / M
         consecutive = 0
@@ -451,7 +522,7 @@ class ContinuationSolver:
             s_try = s + step
             trial = {k: start[k] + s_try * (goal[k] - start[k]) for k in goal}
             guess = self._predict(w, s, s_try, trial, fac, previous) if self.predictor != "none" else w
-            res = newton_solve(pb, guess, trial, self.newton)
+            res = newton_solve(pb, guess, trial, self.newton, factorization=fac)
             total_it += res.iterations
             self.stats["steps"] += 1
             if res.converged:
