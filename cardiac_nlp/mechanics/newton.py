@@ -1,9 +1,14 @@
 """Newton's method with a globalised step and load/homotopy continuation with a predictor (thesis Algorithm 1).
 
 * :func:`newton_solve` -- Newton on the free dofs.  Every iteration is one evaluation of the residual with the
-  point tangents, one assembly of K into the problem's fixed pattern, one numeric refactorisation (the symbolic
-  analysis is reused) and one solve; a trial state is evaluated once and, when accepted, its point tangents
-  give the next K, so the line search costs nothing while full steps are taken.  Steps that invert elements
+  point tangents, one assembly of K into the problem's fixed pattern and one solve of K dw = -R: by GMRES
+  preconditioned with the last numeric factorisation while that converges to a relative residual of 1e-13 in
+  at most 20 iterations (``reuse_factorization``; the factorisation may come from an earlier iteration or
+  from the previous continuation step), else by a new numeric factorisation (the symbolic analysis is
+  reused), which then becomes the preconditioner.  The steps are the exact Newton steps either way (same
+  iterates to round-off); on the LV a factorisation costs ~30 preconditioner applications.  A trial state is
+  evaluated once and, when accepted, its point tangents give the next K, so the line search costs nothing
+  while full steps are taken.  Steps that invert elements
   (J <= 0 at a quadrature point) or produce NaN are shortened; the last factorisation is kept for reuse (the
   adjoint, the continuation predictor) and the tangent at the returned state is assembled on demand.
 * :class:`ContinuationSolver` -- moves any inputs (pressure, gamma field, Dirichlet values, material
@@ -102,7 +107,7 @@ class NewtonResult:
     iterations: int
     residual_norm: float
     history: list = field(default_factory=list)
-    factorization: Factorization | None = None  # of K at the state before the last update
+    factorization: Factorization | None = None  # the last one used: of K at this or an earlier iterate
     #: residual evaluations (line-search trials included) and the accepted damping factor of each iteration
     evaluations: int = 0
     damping: list = field(default_factory=list)
