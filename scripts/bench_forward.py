@@ -333,7 +333,8 @@ def main(argv=None) -> int:
     ap.add_argument("--superlu-max-n", type=int, default=8,
                     help="largest N whose tangent is also factorised with SuperLU for comparison (default 8)")
     ap.add_argument("--dolfinx-factors", default="lu,cholesky",
-                    help="MUMPS factorisations run in DOLFINx: lu, cholesky (LDL^T) or both (default lu,cholesky)")
+                    help="MUMPS factorisations run in DOLFINx, comma-separated: lu, cholesky (LDL^T), and lu-lagK / "
+                         "cholesky-lagK (refactorise every K-th iteration, GMRES between) (default lu,cholesky)")
     ap.add_argument("--repeat", type=int, default=2, help="repetitions of the timed kernels (best of)")
     ap.add_argument("--switch-on-c", action="store_true",
                     help="also solve HO in DOLFINx with the fibre/sheet switch on I4(C) instead of I4(Cbar) and "
@@ -342,8 +343,9 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     ns = [int(v) for v in args.n.split(",") if v]
     factors = tuple(v for v in args.dolfinx_factors.split(",") if v)
-    if not factors or set(factors) - {"lu", "cholesky"}:
-        ap.error(f"--dolfinx-factors takes lu, cholesky or both, got '{args.dolfinx_factors}'")
+    import re
+    if not factors or not all(re.fullmatch(r"(lu|cholesky)(-lag[1-9][0-9]*)?", f) for f in factors):
+        ap.error(f"--dolfinx-factors takes lu, cholesky, lu-lagK, cholesky-lagK, got '{args.dolfinx_factors}'")
     rows = []
     bench_ours(1, "ho", repeat=1), bench_ours(1, "neo-hookean", repeat=1)  # warm-up: kernels compiled
     if args.skfem_max_n:

@@ -16,7 +16,9 @@ with the same strain energy written in UFL (neo-Hookean mu/2 (I1 - 3), or the is
 on Cbar = J^-2/3 C with the fibre/sheet switch I4 >= 1 on Cbar as in cardiac-nlp -- or on C with
 ``switch = "C"``), the same custom quadrature rule, x = 0 clamped and x = 3 shifted by (0, shift, 0), and
 solves it with SNES newtonls (backtracking line search ``bt``, the setup DOLFINx documents as robust) and an
-LU (or LDL^T: ``cholesky``) factorisation by MUMPS, one process, one thread.  Times come from PETSc's event
+LU (or LDL^T: ``cholesky``) factorisation by MUMPS, one process, one thread; ``lu-lagK`` / ``cholesky-lagK``
+refactorise every K-th Newton iteration only (``snes_lag_preconditioner``) and solve the others by GMRES
+preconditioned with the last factorisation to 1e-13 (the counterpart of cardiac-nlp's lagged factorisation).  Times come from PETSc's event
 log: assembly (residual + Jacobian evaluations), numeric factorisation, symbolic factorisation, solves.
 """
 from __future__ import annotations
@@ -93,12 +95,16 @@ def build(case):
 def run(case, factor: str) -> dict:
     t0 = time.perf_counter()
     domain, W, w, R, bcs = build(case)
+    kind, _, lag = factor.partition("-lag")
     opts = {"snes_type": "newtonls", "snes_linesearch_type": "bt", "snes_atol": float(case["atol"]),
             "snes_rtol": float(case["rtol"]), "snes_stol": 0.0, "snes_max_it": int(case["max_iter"]),
-            "ksp_type": "preonly", "pc_type": factor, "pc_factor_mat_solver_type": "mumps"}
+            "ksp_type": "preonly", "pc_type": kind, "pc_factor_mat_solver_type": "mumps"}
+    if lag:  # refactorise every lag-th iteration, GMRES with the last factorisation in between
+        opts.update({"ksp_type": "gmres", "ksp_rtol": 1e-13, "ksp_atol": 0.0, "ksp_max_it": 60,
+                     "ksp_gmres_restart": 60, "snes_lag_preconditioner": int(lag)})
     prefix = f"bench_{factor}_"
     problem = fpetsc.NonlinearProblem(R, w, bcs=bcs, petsc_options=opts, petsc_options_prefix=prefix)
-    if factor == "cholesky":
+    if kind == "cholesky":
         problem.A.setOption(PETSc.Mat.Option.SYMMETRIC, True)
     setup = time.perf_counter() - t0
     events = ["SNESFunctionEval", "SNESJacobianEval", "MatLUFactorNum", "MatLUFactorSym", "MatCholFctrNum",
@@ -123,7 +129,9 @@ def run(case, factor: str) -> dict:
     xdofs = V0.tabulate_dof_coordinates()
     k = int(np.argmin(np.linalg.norm(xdofs - np.asarray(case["probe"]), axis=1)))
     uvals = w.x.array[dofmap].reshape(-1, 3)
-    return {"code": "dolfinx", "factorization": f"mumps {'LDL^T' if factor == 'cholesky' else 'LU'}",
+    label = f"mumps {'LDL^T' if kind == 'cholesky' else 'LU'}" + (f", refactorised every {lag} iterations, GMRES "
+                                                                   "between" if lag else "")
+    return {"code": "dolfinx", "factorization": label,
             "dofs": int(W.dofmap.index_map.size_global * W.dofmap.index_map_bs), "converged": reason > 0,
             "snes_reason": reason, "iterations": its, "setup_s": setup, "solve_s": total,
             "per_iteration_s": total / max(its, 1), "solve_cpu_s": cpu, "per_iteration_cpu_s": cpu / max(its, 1),
