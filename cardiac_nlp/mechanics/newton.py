@@ -148,13 +148,25 @@ def _block_weights(problem: MechanicsProblem, dw: np.ndarray) -> np.ndarray:
     return wts
 
 
+class _SlowKrylov(Exception):
+    pass
+
+
 class _KrylovSolver:
     """Solves with the current tangent K by GMRES, preconditioned with the factorisation ``fac`` of an earlier
-    tangent (``solve`` raises SolverError when GMRES misses ``rtol`` within ``max_iter`` iterations)."""
+    tangent.  ``solve`` raises SolverError when GMRES misses ``rtol`` within ``max_iter`` iterations, or --
+    after ``max_iter // 4`` of them -- when its rate so far would not reach ``rtol`` in ``max_iter`` (the
+    tangent has moved too far from the factorised one: a refactorisation is cheaper)."""
 
     def __init__(self, K, fac: Factorization, rtol: float, max_iter: int):
         self.K, self.fac, self.rtol, self.max_iter = K, fac, rtol, max_iter
         self.iterations = 0
+
+    def _monitor(self, rel: float) -> None:
+        self.iterations += 1
+        k, check = self.iterations, max(self.max_iter // 4, 1)
+        if k == check and not rel <= 10.0 * self.rtol ** (k / self.max_iter):
+            raise _SlowKrylov(rel)
 
     def solve(self, b: np.ndarray) -> np.ndarray:
         import scipy.sparse.linalg as spla
@@ -164,15 +176,17 @@ class _KrylovSolver:
         if nb == 0.0:
             return np.zeros_like(b)
         M = spla.LinearOperator(self.K.shape, matvec=self.fac.solve, dtype=float)
-        x0 = self.fac.solve(b)  # the lagged Newton step itself
-        count = [0]
-        x, info = spla.gmres(self.K, b, x0=x0, M=M, rtol=self.rtol, atol=0.0, restart=self.max_iter, maxiter=1,
-                             callback=lambda _: count.__setitem__(0, count[0] + 1), callback_type="pr_norm")
-        self.iterations = count[0]
+        self.iterations = 0
+        try:
+            x, _ = spla.gmres(self.K, b, M=M, rtol=self.rtol, atol=0.0, restart=self.max_iter, maxiter=1,
+                              callback=self._monitor, callback_type="pr_norm")
+        except _SlowKrylov as slow:
+            raise SolverError(f"GMRES with the lagged factorisation: relative residual {slow.args[0]:.1e} after "
+                              f"{self.iterations} iterations") from None
         rel = float(np.linalg.norm(b - self.K @ x)) / nb
         if not np.all(np.isfinite(x)) or rel > 10 * self.rtol:
             raise SolverError(f"GMRES with the lagged factorisation: relative residual {rel:.1e} after "
-                              f"{count[0]} iterations")
+                              f"{self.iterations} iterations")
         return x
 
 
@@ -213,6 +227,7 @@ def newton_solve(problem: MechanicsProblem, w0: np.ndarray, inputs: Inputs | Non
     # preconditioner of the GMRES steps: the lifted step's factorisation, else the one handed in
     lagged = (fac or factorization) if opt.reuse_factorization else None
     n_fact, n_krylov = (1 if fac is not None else 0), 0
+    lag_allowed = opt.reuse_factorization
     step_solver = None
     last = None  # (dw, dw_bar, lambda) of a damped previous iteration, for the a-priori damping estimate
     watchdog = opt.watchdog if opt.line_search else 0
@@ -230,7 +245,7 @@ def newton_solve(problem: MechanicsProblem, w0: np.ndarray, inputs: Inputs | Non
             watchdog, relaxed, last = 0, 0, None
         K = lin.tangent()
         dw = None
-        if lagged is not None and lagged.current:
+        if lag_allowed and lagged is not None and lagged.current:
             solver = _KrylovSolver(K, lagged, opt.krylov_rtol, opt.krylov_max_iter)
             try:
                 dw = -solver.solve(R)
@@ -239,8 +254,8 @@ def newton_solve(problem: MechanicsProblem, w0: np.ndarray, inputs: Inputs | Non
                 if solver.iterations > opt.krylov_max_iter // 2:
                     lagged = None  # the tangent has moved away from the factorised one: refactorise next time
             except SolverError as exc:
-                log.debug("%s: refactorising", exc)
-                dw = None
+                log.debug("%s: refactorising, no lagged factorisation for the rest of this solve", exc)
+                dw, lag_allowed = None, False
         if dw is None:
             try:
                 fac = factorize(K, opt.linear_solver, symmetric=problem.symmetric_tangent)
