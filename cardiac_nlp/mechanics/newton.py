@@ -5,7 +5,8 @@
   preconditioned with the last numeric factorisation while that converges to a relative residual of 1e-13 in
   at most 20 iterations (``reuse_factorization``; the factorisation may come from an earlier iteration or
   from the previous continuation step), else by a new numeric factorisation (the symbolic analysis is
-  reused), which then becomes the preconditioner.  The steps are the exact Newton steps either way (same
+  reused), which then becomes the preconditioner.  A GMRES solve whose rate after 5 iterations cannot reach
+  the tolerance is abandoned, and that Newton solve refactorises from then on (the shear cube from rest).  The steps are the exact Newton steps either way (same
   iterates to round-off); on the LV a factorisation costs ~30 preconditioner applications.  A trial state is
   evaluated once and, when accepted, its point tangents give the next K, so the line search costs nothing
   while full steps are taken.  Steps that invert elements
