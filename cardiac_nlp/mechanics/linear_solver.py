@@ -331,6 +331,46 @@ def factorize(A: sp.spmatrix, method: str | None = None, symmetric: bool = False
     return BACKENDS[method](sp.csr_matrix(A))
 
 
+class _SlowKrylov(Exception):
+    pass
+
+
+class LaggedKrylovSolver:
+    """Solves with the current tangent K by GMRES, preconditioned with the factorisation ``fac`` of an earlier
+    tangent.  ``solve`` raises SolverError when GMRES misses ``rtol`` within ``max_iter`` iterations, or --
+    after ``max_iter // 4`` of them -- when its rate so far would not reach ``rtol`` in ``max_iter`` (the
+    tangent has moved too far from the factorised one: a refactorisation is cheaper)."""
+
+    def __init__(self, K, fac: Factorization, rtol: float, max_iter: int):
+        self.K, self.fac, self.rtol, self.max_iter = K, fac, rtol, max_iter
+        self.iterations = 0
+
+    def _monitor(self, rel: float) -> None:
+        self.iterations += 1
+        k, check = self.iterations, max(self.max_iter // 4, 1)
+        if k == check and not rel <= 10.0 * self.rtol ** (k / self.max_iter):
+            raise _SlowKrylov(rel)
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        b = np.asarray(b, float)
+        nb = float(np.linalg.norm(b))
+        if nb == 0.0:
+            return np.zeros_like(b)
+        M = spla.LinearOperator(self.K.shape, matvec=self.fac.solve, dtype=float)
+        self.iterations = 0
+        try:
+            x, _ = spla.gmres(self.K, b, M=M, rtol=self.rtol, atol=0.0, restart=self.max_iter, maxiter=1,
+                              callback=self._monitor, callback_type="pr_norm")
+        except _SlowKrylov as slow:
+            raise SolverError(f"GMRES with the lagged factorisation: relative residual {slow.args[0]:.1e} after "
+                              f"{self.iterations} iterations") from None
+        rel = float(np.linalg.norm(b - self.K @ x)) / nb
+        if not np.all(np.isfinite(x)) or rel > 10 * self.rtol:
+            raise SolverError(f"GMRES with the lagged factorisation: relative residual {rel:.1e} after "
+                              f"{self.iterations} iterations")
+        return x
+
+
 def solve_with_refinement(K: sp.spmatrix, fac: Factorization, b: np.ndarray, *, transpose: bool = False,
                           rtol: float = 1e-12, max_iter: int = 8) -> tuple[np.ndarray, int]:
     """Solve K x = b (or K^T x = b) using ``fac``, a factorisation of a nearby matrix, as preconditioner.

@@ -6,12 +6,12 @@
   at most 20 iterations (``reuse_factorization``; the factorisation may come from an earlier iteration or
   from the previous continuation step), else by a new numeric factorisation (the symbolic analysis is
   reused), which then becomes the preconditioner.  A GMRES solve whose rate after 5 iterations cannot reach
-  the tolerance is abandoned, and that Newton solve refactorises from then on (the shear cube from rest).  The steps are the exact Newton steps either way (same
-  iterates to round-off); on the LV a factorisation costs ~30 preconditioner applications.  A trial state is
-  evaluated once and, when accepted, its point tangents give the next K, so the line search costs nothing
-  while full steps are taken.  Steps that invert elements
-  (J <= 0 at a quadrature point) or produce NaN are shortened; the last factorisation is kept for reuse (the
-  adjoint, the continuation predictor) and the tangent at the returned state is assembled on demand.
+  the tolerance is abandoned, and that Newton solve refactorises from then on (the shear cube from rest).
+  The steps are the exact Newton steps either way (same iterates to round-off); on the LV a factorisation
+  costs ~30 preconditioner applications.  A trial state is evaluated once and, when accepted, its point
+  tangents give the next K, so the line search costs nothing while full steps are taken.  Steps that invert
+  elements (J <= 0 at a quadrature point) or produce NaN are shortened; the last factorisation is kept for
+  reuse (the adjoint, the continuation predictor) and the tangent at the returned state is assembled on demand.
 * :class:`ContinuationSolver` -- moves any inputs (pressure, gamma field, Dirichlet values, material
   parameters) from their current to target values in M = ceil(max|Delta| / delta_max) equal increments
   (Algorithm 1), predicting each new state from the last one, halving the increment on failure instead of
@@ -61,7 +61,7 @@ from typing import Mapping
 import numpy as np
 
 from ..errors import ConvergenceError, InputError, SolverError
-from .linear_solver import Factorization, factorize
+from .linear_solver import Factorization, LaggedKrylovSolver, factorize
 from .problem import Inputs, Linearization, MechanicsProblem
 
 log = logging.getLogger(__name__)
@@ -149,48 +149,6 @@ def _block_weights(problem: MechanicsProblem, dw: np.ndarray) -> np.ndarray:
     return wts
 
 
-class _SlowKrylov(Exception):
-    pass
-
-
-class _KrylovSolver:
-    """Solves with the current tangent K by GMRES, preconditioned with the factorisation ``fac`` of an earlier
-    tangent.  ``solve`` raises SolverError when GMRES misses ``rtol`` within ``max_iter`` iterations, or --
-    after ``max_iter // 4`` of them -- when its rate so far would not reach ``rtol`` in ``max_iter`` (the
-    tangent has moved too far from the factorised one: a refactorisation is cheaper)."""
-
-    def __init__(self, K, fac: Factorization, rtol: float, max_iter: int):
-        self.K, self.fac, self.rtol, self.max_iter = K, fac, rtol, max_iter
-        self.iterations = 0
-
-    def _monitor(self, rel: float) -> None:
-        self.iterations += 1
-        k, check = self.iterations, max(self.max_iter // 4, 1)
-        if k == check and not rel <= 10.0 * self.rtol ** (k / self.max_iter):
-            raise _SlowKrylov(rel)
-
-    def solve(self, b: np.ndarray) -> np.ndarray:
-        import scipy.sparse.linalg as spla
-
-        b = np.asarray(b, float)
-        nb = float(np.linalg.norm(b))
-        if nb == 0.0:
-            return np.zeros_like(b)
-        M = spla.LinearOperator(self.K.shape, matvec=self.fac.solve, dtype=float)
-        self.iterations = 0
-        try:
-            x, _ = spla.gmres(self.K, b, M=M, rtol=self.rtol, atol=0.0, restart=self.max_iter, maxiter=1,
-                              callback=self._monitor, callback_type="pr_norm")
-        except _SlowKrylov as slow:
-            raise SolverError(f"GMRES with the lagged factorisation: relative residual {slow.args[0]:.1e} after "
-                              f"{self.iterations} iterations") from None
-        rel = float(np.linalg.norm(b - self.K @ x)) / nb
-        if not np.all(np.isfinite(x)) or rel > 10 * self.rtol:
-            raise SolverError(f"GMRES with the lagged factorisation: relative residual {rel:.1e} after "
-                              f"{self.iterations} iterations")
-        return x
-
-
 def newton_solve(problem: MechanicsProblem, w0: np.ndarray, inputs: Inputs | None = None,
                  options: NewtonOptions | None = None, *, factorization: Factorization | None = None
                  ) -> NewtonResult:
@@ -247,7 +205,7 @@ def newton_solve(problem: MechanicsProblem, w0: np.ndarray, inputs: Inputs | Non
         K = lin.tangent()
         dw = None
         if lag_allowed and lagged is not None and lagged.current:
-            solver = _KrylovSolver(K, lagged, opt.krylov_rtol, opt.krylov_max_iter)
+            solver = LaggedKrylovSolver(K, lagged, opt.krylov_rtol, opt.krylov_max_iter)
             try:
                 dw = -solver.solve(R)
                 fac, step_solver = lagged, solver
