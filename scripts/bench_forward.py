@@ -10,7 +10,10 @@ Ours (cardiac_nlp): one Newton solve from the unloaded state (no continuation), 
 iteration, and -- timed separately at the solution, best of ``--repeat`` -- the assembly of one iteration
 (point state, material kernels, residual and tangent into the fixed pattern), the PARDISO numeric
 refactorisation (symbolic analysis reused), the solve, and ``overhead`` = time per iteration / (assembly +
-refactorisation).
+refactorisation).  ``ovhRun`` is the same ratio with the floor timed inside the Newton solve itself (its mean
+evaluation, tangent assembly and factorisation, ``NewtonResult.seconds``): insensitive to load that changes
+between the solve and the separate timings; its remainder is the solves, the extra evaluations (line search,
+final residual), a failed GMRES attempt and bookkeeping.
 
 DOLFINx (``--dolfinx-python``, default ``$DOLFINX_PYTHON`` or ``~/.venvs/dolfinx/bin/python``): the same mesh,
 law, boundary conditions and quadrature rule in UFL, solved by PETSc SNES (newtonls, bt line search) with
@@ -127,7 +130,16 @@ def bench_ours(n: int, law: str = "ho", backends=("pardiso", "superlu"), repeat:
         newton[method] = {"converged": bool(res.converged), "iterations": res.iterations, "seconds": dt,
                           "per_iteration_s": dt / max(res.iterations, 1), "cpu_s": dc,
                           "per_iteration_cpu_s": dc / max(res.iterations, 1), "evaluations": res.evaluations,
-                          "damping": res.damping, "strategy": "one Newton solve from the unloaded state"}
+                          "damping": res.damping, "strategy": "one Newton solve from the unloaded state",
+                          "phase_seconds": res.seconds, "factorizations": res.factorizations}
+        sec = res.seconds
+        if res.iterations and res.factorizations and res.evaluations:
+            # the same floor from inside this solve: one evaluation, one tangent, one factorisation (the first
+            # one's symbolic analysis included) per iteration; everything else is overhead
+            floor_run = (sec["evaluation"] / res.evaluations + sec["tangent"] / res.iterations
+                         + sec["factorization"] / res.factorizations)
+            newton[method]["assembly_plus_factor_in_run_s"] = floor_run
+            newton[method]["overhead_in_run"] = newton[method]["per_iteration_s"] / floor_run
         w_sol = res.w
     pb.inputs = pb.with_inputs({"dirichlet:x1": target_x1})
     out["newton"] = newton
@@ -417,7 +429,7 @@ def _print_row(row):
     global _HEADER_DONE
     if not _HEADER_DONE:
         print(f"{'N':>3} {'dofs':>7} {'law':>3} | {'it':>3} {'s/it':>7} {'asm':>7} {'refac':>7} {'solve':>7} "
-              f"{'ovh':>5} {'ovhCPU':>6} | {'DOLFINx':>7} {'it':>3} {'s/it':>7} {'asm':>7} {'factor':>7} | "
+              f"{'ovh':>5} {'ovhCPU':>6} {'ovhRun':>6} | {'DOLFINx':>7} {'it':>3} {'s/it':>7} {'asm':>7} {'factor':>7} | "
               f"{'ratio':>6} {'rCPU':>6} {'du_rel':>8}")
         _HEADER_DONE = True
     for law, key, dkey in (("ho", "ours_ho", "dolfinx_ho"), ("nh", "ours_neo_hookean", "dolfinx_neo_hookean")):
@@ -426,7 +438,8 @@ def _print_row(row):
         fa = ours["factorization"].get("pardiso", {})
         line = (f"{row['n']:>3} {row['dofs']:>7} {law:>3} | {nw['iterations']:>3} {_f(nw['per_iteration_s'])} "
                 f"{_f(ours['assembly_s'])} {_f(fa.get('factor_s'))} {_f(fa.get('solve_s'))} "
-                f"{_f(ours.get('overhead'), '{:5.2f}')} {_f(ours.get('overhead_cpu'), '{:6.2f}')} | ")
+                f"{_f(ours.get('overhead'), '{:5.2f}')} {_f(ours.get('overhead_cpu'), '{:6.2f}')} "
+                f"{_f(nw.get('overhead_in_run'), '{:6.2f}')} | ")
         if ref and "skipped" not in ref:
             name = "ho" if law == "ho" else "neo_hookean"
             ratio = row.get(f"ratio_{name}_vs_dolfinx")

@@ -54,7 +54,9 @@ from __future__ import annotations
 import hashlib
 import logging
 import math
+import time
 from collections import OrderedDict
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Mapping
 
@@ -116,6 +118,8 @@ class NewtonResult:
     #: numeric factorisations done, and Newton steps solved by GMRES with an earlier factorisation
     factorizations: int = 0
     krylov_steps: int = 0
+    #: wall seconds spent in each phase (``NEWTON_PHASES``); the rest of the solve is bookkeeping
+    seconds: dict = field(default_factory=dict)
 
     @property
     def tangent(self):
@@ -130,6 +134,28 @@ class NewtonResult:
     @tangent.setter
     def tangent(self, K):
         self.__dict__["_tangent"] = K
+
+
+#: phases timed by :func:`newton_solve`: evaluations of the residual and point state (``evaluations`` of
+#: them, line-search trials included), tangent matrix assembly (one per iteration), numeric factorisations
+#: (with the symbolic analysis of a new pattern), and the solves with a factorisation (substitutions, GMRES
+#: iterations with a lagged factorisation, simplified Newton corrections)
+NEWTON_PHASES = ("evaluation", "tangent", "factorization", "linear_solve")
+
+
+class _Clock:
+    """Accumulates wall seconds per phase: ``with clock("tangent"): ...``."""
+
+    def __init__(self):
+        self.seconds = dict.fromkeys(NEWTON_PHASES, 0.0)
+
+    @contextmanager
+    def __call__(self, phase: str):
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[phase] += time.perf_counter() - t0
 
 
 def _norm(v: np.ndarray) -> float:
@@ -158,34 +184,47 @@ def newton_solve(problem: MechanicsProblem, w0: np.ndarray, inputs: Inputs | Non
     opt = options or NewtonOptions()
     inputs = inputs or problem.inputs
     free = problem.free
+    clock = _Clock()
     w = np.array(w0, float, copy=True)
     it = 0
     n_eval = 0
     damping: list[float] = []
+    history: list[float] = []
     fac = None
+    n_fact, n_krylov = 0, 0
+    rn = float("inf")
+    lin = None
+
+    def result(converged: bool = False) -> NewtonResult:
+        # failures clear ``lin`` first: their last evaluation is of no use to the caller
+        return NewtonResult(w, converged, it, rn, history, fac, n_eval, damping, linearization=lin,
+                            factorizations=n_fact, krylov_steps=n_krylov, seconds=clock.seconds)
+
     target = problem.apply_dirichlet(w, inputs)
     jump = target - w
-    lin = None
     if np.any(jump != 0):
         # first Newton step with the Dirichlet increment lifted into the interior (avoids inverted elements)
         it = 1
-        lifted = _lifted_step(problem, w, target, jump, inputs, opt)
+        lifted = _lifted_step(problem, w, target, jump, inputs, opt, clock)
         n_eval += 1
         if lifted is None:
-            return NewtonResult(target, False, 1, float("inf"), [], evaluations=n_eval)
+            w = target
+            return result()
         w, fac = lifted
+        n_fact = 1
         damping.append(1.0)
-    lin = problem.evaluate(w, inputs)
+    with clock("evaluation"):
+        lin = problem.evaluate(w, inputs)
     n_eval += 1
     R = lin.residual
     r0 = rn = _norm(R)
-    history = [rn]
+    history.append(rn)
     if not np.isfinite(rn) or lin.min_jacobian <= 0:
-        return NewtonResult(w, False, it, rn, history, fac, n_eval, damping)
+        lin = None
+        return result()
     tol = max(opt.atol, opt.rtol * r0)
     # preconditioner of the GMRES steps: the lifted step's factorisation, else the one handed in
     lagged = (fac or factorization) if opt.reuse_factorization else None
-    n_fact, n_krylov = (1 if fac is not None else 0), 0
     lag_allowed = opt.reuse_factorization
     step_solver = None
     last = None  # (dw, dw_bar, lambda) of a damped previous iteration, for the a-priori damping estimate
@@ -198,16 +237,19 @@ def newton_solve(problem: MechanicsProblem, w0: np.ndarray, inputs: Inputs | Non
             # the relaxed step was not followed by progress within the watchdog's iterations: back to the best
             # state, monotone from here on
             w = best[0]
-            lin = problem.evaluate(w, inputs)
+            with clock("evaluation"):
+                lin = problem.evaluate(w, inputs)
             n_eval += 1
             R, rn = lin.residual, best[1]
             watchdog, relaxed, last = 0, 0, None
-        K = lin.tangent()
+        with clock("tangent"):
+            K = lin.tangent()
         dw = None
         if lag_allowed and lagged is not None and lagged.current:
             solver = LaggedKrylovSolver(K, lagged, opt.krylov_rtol, opt.krylov_max_iter)
             try:
-                dw = -solver.solve(R)
+                with clock("linear_solve"):
+                    dw = -solver.solve(R)
                 fac, step_solver = lagged, solver
                 n_krylov += 1
                 if solver.iterations > opt.krylov_max_iter // 2:
@@ -217,19 +259,21 @@ def newton_solve(problem: MechanicsProblem, w0: np.ndarray, inputs: Inputs | Non
                 dw, lag_allowed = None, False
         if dw is None:
             try:
-                fac = factorize(K, opt.linear_solver, symmetric=problem.symmetric_tangent)
+                with clock("factorization"):
+                    fac = factorize(K, opt.linear_solver, symmetric=problem.symmetric_tangent)
                 n_fact += 1
                 step_solver = fac
-                dw = -fac.solve(R)
+                with clock("linear_solve"):
+                    dw = -fac.solve(R)
             except SolverError as exc:
                 log.debug("linear solve failed: %s", exc)
-                return NewtonResult(w, False, it, rn, history, fac, n_eval, damping, factorizations=n_fact,
-                                    krylov_steps=n_krylov)
+                lin = None
+                return result()
             if opt.reuse_factorization:
                 lagged = fac
         if not np.all(np.isfinite(dw)):
-            return NewtonResult(w, False, it, rn, history, fac, n_eval, damping, factorizations=n_fact,
-                                krylov_steps=n_krylov)
+            lin = None
+            return result()
         lin.release_point_data()
         step = None
         entered = False
@@ -239,7 +283,8 @@ def newton_solve(problem: MechanicsProblem, w0: np.ndarray, inputs: Inputs | Non
             # non-monotone full step: accepted when admissible and not absurdly worse than the best state
             w_try = w.copy()
             w_try[free] += dw
-            lin_try = problem.evaluate(w_try, inputs)
+            with clock("evaluation"):
+                lin_try = problem.evaluate(w_try, inputs)
             n_eval += 1
             rn_try = _norm(lin_try.residual) if lin_try.admissible else math.inf
             if rn_try <= (1 - 1e-4) * best[1] or rn_try < opt.atol:
@@ -256,11 +301,11 @@ def newton_solve(problem: MechanicsProblem, w0: np.ndarray, inputs: Inputs | Non
                 den = _norm(wts * (dw_bar - dw)) * _norm(wts * dw)
                 num = _norm(wts * dw_prev) * _norm(wts * dw_bar) * lam_prev
                 lam0 = min(1.0, max(num / den if den > 0 else 1.0, 2 * lam_prev))
-            step = _line_search(problem, w, dw, R, rn, step_solver, inputs, opt, lam0)
+            step = _line_search(problem, w, dw, R, rn, step_solver, inputs, opt, lam0, clock)
             n_eval += step.evaluations
             if step.linearization is None:
-                return NewtonResult(w, False, it, rn, history, fac, n_eval, damping, factorizations=n_fact,
-                                    krylov_steps=n_krylov)
+                lin = None
+                return result()
         lam = step.lam
         damping.append(lam)
         w, lin = step.w, step.linearization
@@ -272,9 +317,7 @@ def newton_solve(problem: MechanicsProblem, w0: np.ndarray, inputs: Inputs | Non
         elif relaxed and not entered:
             relaxed += 1
         last = (dw, step.dw_bar, lam) if lam < 1.0 and step.dw_bar is not None else None
-    converged = rn <= tol
-    return NewtonResult(w, converged, it, rn, history, fac, n_eval, damping, linearization=lin,
-                        factorizations=n_fact, krylov_steps=n_krylov)
+    return result(rn <= tol)
 
 
 @dataclass
@@ -287,7 +330,7 @@ class _Step:
 
 
 def _line_search(problem: MechanicsProblem, w, dw, R, rn, fac, inputs, opt: NewtonOptions,
-                 lam0: float) -> _Step:
+                 lam0: float, clock: _Clock) -> _Step:
     """Shorten the Newton step dw until the trial state is admissible and (with a line search) acceptable."""
     free = problem.free
     lam = min(1.0, lam0)
@@ -296,7 +339,8 @@ def _line_search(problem: MechanicsProblem, w, dw, R, rn, fac, inputs, opt: Newt
     for _ in range(opt.max_backtracks + 1):
         w_try = w.copy()
         w_try[free] += lam * dw
-        lin = problem.evaluate(w_try, inputs)
+        with clock("evaluation"):
+            lin = problem.evaluate(w_try, inputs)
         n += 1
         if not lin.admissible:
             lam *= 0.5
@@ -314,7 +358,8 @@ def _line_search(problem: MechanicsProblem, w, dw, R, rn, fac, inputs, opt: Newt
             return _Step(w_try, lin, lam, n)
         # natural monotonicity: simplified Newton correction with the factorisation at hand
         try:
-            dw_bar = -fac.solve(lin.residual)
+            with clock("linear_solve"):
+                dw_bar = -fac.solve(lin.residual)
         except SolverError:
             dw_bar = None
         if dw_bar is None or not np.all(np.isfinite(dw_bar)):
@@ -334,18 +379,23 @@ def _line_search(problem: MechanicsProblem, w, dw, R, rn, fac, inputs, opt: Newt
     return _Step(None, None, lam, n)
 
 
-def _lifted_step(problem: MechanicsProblem, w, target, jump, inputs, opt: NewtonOptions):
+def _lifted_step(problem: MechanicsProblem, w, target, jump, inputs, opt: NewtonOptions, clock: _Clock):
     """(w + dw, factorisation) with dw_D = jump and K_FF dw_F = -R_F - K_FD jump (None if the step inverts
     elements or the solve fails).  K_FF comes from the problem's fixed pattern, K_FD jump from the point
     tangents without assembling the constrained columns."""
     free = problem.free
-    lin = problem.evaluate(w, inputs)
-    if not lin.admissible:
-        return None
-    rhs = -(lin.residual + lin.tangent_action(jump)[free])
+    with clock("evaluation"):
+        lin = problem.evaluate(w, inputs)
+        if not lin.admissible:
+            return None
+        rhs = -(lin.residual + lin.tangent_action(jump)[free])
+    with clock("tangent"):
+        K = lin.tangent()
     try:
-        fac = factorize(lin.tangent(), opt.linear_solver, symmetric=problem.symmetric_tangent)
-        dwF = fac.solve(rhs)
+        with clock("factorization"):
+            fac = factorize(K, opt.linear_solver, symmetric=problem.symmetric_tangent)
+        with clock("linear_solve"):
+            dwF = fac.solve(rhs)
     except SolverError:
         return None
     out = target.copy()

@@ -1,8 +1,10 @@
-"""Solve a Pyomo model with IPOPT through cyipopt: :func:`solve_pyomo` -> :class:`BridgeResult`.
+"""Solve a Pyomo model with IPOPT: :func:`solve_pyomo` -> :class:`BridgeResult`.
 
 The model is compiled once into a :class:`~cardiac_nlp.nlp.pyomo_bridge.PyomoNLP` (expression
-templates, vectorised callbacks) and handed to ``cyipopt.Problem``; no AMPL executable or ASL is
-needed.  After the solve the primal values are written back into the Pyomo variables and the
+templates, vectorised callbacks) and handed to IPOPT's C interface
+(:class:`~cardiac_nlp.nlp.ipopt_capi.IpoptCProblem`: cyipopt's callback protocol and library, with the
+Jacobian and Hessian values copied into IPOPT's buffers in one vectorised step); no AMPL executable or ASL
+is needed.  After the solve the primal values are written back into the Pyomo variables and the
 multipliers into the model's import suffixes, with the signs Pyomo's ``ipopt`` (AMPL) interface uses.
 
 Sign conventions (s = +1 for ``minimize``, -1 for ``maximize``)
@@ -36,6 +38,7 @@ import numpy as np
 from pyomo.core.base.suffix import Suffix
 
 from cardiac_nlp.errors import InputError, SolverError
+from cardiac_nlp.nlp.ipopt_capi import IpoptCProblem
 from cardiac_nlp.nlp.pyomo_bridge import PyomoNLP
 
 #: MUMPS settings that were fastest on finite-element NLPs here (not forced; pass them in ``options``).
@@ -54,7 +57,7 @@ class BridgeResult:
     ``objective`` is the model's objective value in its own sense; ``history`` has one dict per IPOPT
     iteration (``iter, objective, inf_pr, inf_du, mu, alpha_pr``, objective in the model's sense);
     ``counts``/``callback_s`` are the number of calls / seconds spent per callback; ``ipopt_s`` is the
-    time inside ``cyipopt.Problem.solve`` (callbacks included), ``build_s`` the model compilation time
+    time inside IPOPT's solve (callbacks included), ``build_s`` the model compilation time
     and ``wall_s`` everything including loading the solution.  Vectors are in ``nlp`` order
     (``nlp.pyomo_variables`` / ``nlp.pyomo_constraints``); see the module docstring for their signs.
     """
@@ -80,7 +83,7 @@ class BridgeResult:
 
 
 class _IpoptCallbacks:
-    """cyipopt problem object: forwards to a :class:`PyomoNLP`, counts, times, records iterations.
+    """IPOPT problem object (cyipopt's protocol): forwards to a :class:`PyomoNLP`, counts, times, records iterations.
 
     Arithmetic failures (and :class:`~cardiac_nlp.errors.SolverError`) in the objective or constraint
     callbacks, and non-finite values there, become ``cyipopt.CyIpoptEvaluationError`` so that IPOPT
@@ -226,7 +229,7 @@ def solve_pyomo(model, options: Mapping[str, Any] | None = None, *, hessian: str
                 tee: bool = False, max_iter: int = 3000, history: bool = True,
                 warm_start: BridgeResult | Mapping[str, np.ndarray] | None = None,
                 load_solution: bool = True, jit: bool = False) -> BridgeResult:
-    """Solve a Pyomo model (or a prebuilt :class:`PyomoNLP`) with IPOPT via cyipopt.
+    """Solve a Pyomo model (or a prebuilt :class:`PyomoNLP`) with IPOPT (C interface, module docstring).
 
     Parameters
     ----------
@@ -275,11 +278,9 @@ def solve_pyomo(model, options: Mapping[str, Any] | None = None, *, hessian: str
     callbacks_type = {"exact": _ExactHessianCallbacks, "gauss-newton": _GaussNewtonCallbacks,
                       "hybrid": _HybridHessianCallbacks, "limited-memory": _IpoptCallbacks}[hessian]
     callbacks = callbacks_type(nlp, history)
-    problem = cyipopt.Problem(n=nlp.n, m=nlp.m, problem_obj=callbacks,
-                              lb=_ipopt_bounds(nlp.x_lower),
-                              ub=_ipopt_bounds(nlp.x_upper),
-                              cl=_ipopt_bounds(nlp.g_lower),
-                              cu=_ipopt_bounds(nlp.g_upper))
+    problem = IpoptCProblem(n=nlp.n, m=nlp.m, problem_obj=callbacks,
+                            lb=_ipopt_bounds(nlp.x_lower), ub=_ipopt_bounds(nlp.x_upper),
+                            cl=_ipopt_bounds(nlp.g_lower), cu=_ipopt_bounds(nlp.g_upper))
     merged_options: dict[str, Any] = {"print_level": 5 if tee else 0, "max_iter": int(max_iter)}
     if not tee:
         merged_options["sb"] = "yes"
