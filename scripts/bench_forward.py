@@ -445,7 +445,7 @@ def _print_row(row):
             ratio = row.get(f"ratio_{name}_vs_dolfinx")
             ratio_cpu = row.get(f"ratio_{name}_vs_dolfinx_cpu")
             du = row.get(f"{name}_u_probe_relative_difference", float("nan"))
-            line += (f"{ref['factorization'][6:]:>7} {ref['iterations']:>3} {_f(ref['per_iteration_s'])} "
+            line += (f"{ref.get('variant', ref['factorization'][6:]):>7} {ref['iterations']:>3} {_f(ref['per_iteration_s'])} "
                      f"{_f(ref['assembly_s'])} {_f(ref['factor_s'])} | {_f(ratio, '{:6.3f}')} "
                      f"{_f(ratio_cpu, '{:6.3f}')} {du:8.1e}")
         else:

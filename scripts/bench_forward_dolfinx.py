@@ -132,6 +132,7 @@ def run(case, factor: str) -> dict:
     label = f"mumps {'LDL^T' if kind == 'cholesky' else 'LU'}" + (f", refactorised every {lag} iterations, GMRES "
                                                                    "between" if lag else "")
     return {"code": "dolfinx", "factorization": label,
+            "variant": ("LDLt" if kind == "cholesky" else "LU") + (f"-lag{lag}" if lag else ""),
             "dofs": int(W.dofmap.index_map.size_global * W.dofmap.index_map_bs), "converged": reason > 0,
             "snes_reason": reason, "iterations": its, "setup_s": setup, "solve_s": total,
             "per_iteration_s": total / max(its, 1), "solve_cpu_s": cpu, "per_iteration_cpu_s": cpu / max(its, 1),

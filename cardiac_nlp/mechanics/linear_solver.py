@@ -21,6 +21,10 @@ import scipy.sparse.linalg as spla
 from ..errors import SolverError
 
 
+#: factorisation precisions of :func:`factorize`
+PRECISIONS = ("double", "single")
+
+
 def _same_memory(a: np.ndarray, b: np.ndarray) -> bool:
     """True if two arrays are views of the same memory with the same layout (hence equal)."""
     return a is b or (a.shape == b.shape and a.strides == b.strides and a.dtype == b.dtype
@@ -102,9 +106,11 @@ class _MKLPardiso:
             cls._lib = fn
         return cls._lib
 
-    def __init__(self, indptr: np.ndarray, indices: np.ndarray, mtype: int, data: np.ndarray):
+    def __init__(self, indptr: np.ndarray, indices: np.ndarray, mtype: int, data: np.ndarray,
+                 single: bool = False):
         self.fn = self.library()
         self.mtype = mtype
+        self.dtype = np.float32 if single else np.float64
         self.n = len(indptr) - 1
         self.indptr = np.ascontiguousarray(indptr, dtype=np.int32)
         self.indices = np.ascontiguousarray(indices, dtype=np.int32)
@@ -116,16 +122,15 @@ class _MKLPardiso:
         ip[10] = ip[12] = 1 if mtype == 11 else 0  # scaling and weighted matching (non-symmetric)
         ip[17] = -1  # report nnz of the factors
         ip[20] = 0  # symmetric indefinite: 1x1 diagonal pivots (Bunch-Kaufman after a perturbed pivot)
+        ip[27] = 1 if single else 0  # single precision: values, factors, right-hand sides and solutions
         ip[34] = 1  # zero-based indices
         self.iparm = ip
         self.perm = np.zeros(max(self.n, 1), dtype=np.int32)
         self.generation = 0
         self._alive = False
         # the analysis reads the values too (weighted matching and scaling of the non-symmetric case)
-        self._data = np.ascontiguousarray(data, dtype=float)
-        if not np.all(np.isfinite(self._data)):
-            raise SolverError("tangent matrix has NaN or infinite entries")
-        z = np.zeros(1)
+        self._data = self._values(data)
+        z = np.zeros(1, dtype=self.dtype)
         self._call(11, self._data, z, z, 1)
         self._alive = True
 
@@ -152,11 +157,18 @@ class _MKLPardiso:
         if err.value != 0:
             raise SolverError(f"PARDISO phase {phase} failed (error {err.value}{_PARDISO_ERRORS.get(err.value, '')})")
 
-    def factorize(self, data: np.ndarray) -> int:
-        data = np.ascontiguousarray(data, dtype=float)
+    def _values(self, data: np.ndarray) -> np.ndarray:
         if not np.all(np.isfinite(data)):
             raise SolverError("tangent matrix has NaN or infinite entries")
-        z = np.zeros(1)
+        with np.errstate(over="ignore"):
+            values = np.ascontiguousarray(data, dtype=self.dtype)
+        if self.dtype != np.float64 and not np.all(np.isfinite(values)):
+            raise SolverError("tangent matrix entries overflow single precision")
+        return values
+
+    def factorize(self, data: np.ndarray) -> int:
+        data = self._values(data)
+        z = np.zeros(1, dtype=self.dtype)
         self._call(22, data, z, z, 1)
         if self.mtype == -2 and self.iparm[20] == 0 and self.iparm[13] > 0:
             self.iparm[20] = 1  # a perturbed 1x1 pivot: Bunch-Kaufman from here on
@@ -168,14 +180,14 @@ class _MKLPardiso:
     def solve(self, b: np.ndarray, transpose: bool = False) -> np.ndarray:
         b = np.asarray(b, dtype=float)
         nrhs = 1 if b.ndim == 1 else b.shape[1]
-        bf = np.asfortranarray(b)
+        bf = np.asfortranarray(b, dtype=self.dtype)
         x = np.zeros_like(bf, order="F")
         self.iparm[11] = 2 if transpose else 0
         try:
             self._call(33, self._data, bf, x, nrhs)
         finally:
             self.iparm[11] = 0
-        return np.ascontiguousarray(x)
+        return np.ascontiguousarray(x, dtype=float)
 
     def __del__(self):
         if getattr(self, "_alive", False):
@@ -196,8 +208,9 @@ class _PatternHandle:
     successive tangents of a Newton solve; for symmetric matrices it also holds the positions of the upper
     triangle in the full CSR data."""
 
-    def __init__(self, A: sp.csr_matrix, mtype: int):
+    def __init__(self, A: sp.csr_matrix, mtype: int, single: bool = False):
         self.mtype = mtype
+        self.single = single
         self.full_indptr = A.indptr
         self.full_indices = A.indices
         if mtype == -2:
@@ -205,10 +218,10 @@ class _PatternHandle:
             upper = A.indices >= rows
             self.upper = np.flatnonzero(upper)
             indptr = np.concatenate([[0], np.cumsum(np.bincount(rows[upper], minlength=A.shape[0]))])
-            self.solver = _MKLPardiso(indptr, A.indices[self.upper], mtype, A.data[self.upper])
+            self.solver = _MKLPardiso(indptr, A.indices[self.upper], mtype, A.data[self.upper], single)
         else:
             self.upper = None
-            self.solver = _MKLPardiso(A.indptr, A.indices, mtype, A.data)
+            self.solver = _MKLPardiso(A.indptr, A.indices, mtype, A.data, single)
 
     def matches(self, A) -> bool:
         if _same_memory(A.indices, self.full_indices) and _same_memory(A.indptr, self.full_indptr):
@@ -231,21 +244,35 @@ class PardisoFactorization(Factorization):
     """MKL PARDISO: real non-symmetric (mtype 11) or, for symmetric tangents, symmetric indefinite (mtype -2,
     upper triangle).  Factorisations of matrices with the same pattern share one symbolic analysis; the handle
     holds one numeric factorisation at a time, so a factorisation that has been superseded by a later one
-    re-factorises privately when it is used again (e.g. by an adjoint solve after another Newton solve)."""
-    method = "pardiso"
-    _handles: dict[tuple[int, int], _PatternHandle] = {}
+    re-factorises privately when it is used again (e.g. by an adjoint solve after another Newton solve).
 
-    def __init__(self, A, symmetric: bool = False):
+    ``precision="single"``: the factors are computed in single precision (about half the time and memory
+    of the double-precision ones) and every solve is refined in double precision against the matrix
+    (x += F^{-1}(b - A x)) until the relative residual is below ``SINGLE_RTOL``, so that ``solve`` is as
+    exact as with double-precision factors; a refinement that stalls (A too ill-conditioned for single
+    precision, kappa(A) ~ 1e7 or more) raises :class:`SolverError` -- the caller refactorises in double.
+    """
+    method = "pardiso"
+    _handles: dict[tuple[int, int, str], _PatternHandle] = {}
+    #: relative residual of a refined single-precision solve, and its maximum number of sweeps
+    SINGLE_RTOL = 1e-14
+    SINGLE_MAX_SWEEPS = 8
+
+    def __init__(self, A, symmetric: bool = False, precision: str = "double"):
+        if precision not in PRECISIONS:
+            raise ValueError(f"unknown factorisation precision '{precision}' (choose {', '.join(PRECISIONS)})")
         A = A if isinstance(A, sp.csr_matrix) else sp.csr_matrix(A)
         if not A.has_sorted_indices:
             A = A.sorted_indices()
         super().__init__(A)
         self.symmetric = symmetric
+        self.precision = precision
+        self.refinement_sweeps = 0
         mtype = -2 if symmetric else 11
-        key = (mtype, A.shape[0])
+        key = (mtype, A.shape[0], precision)
         h = self._handles.get(key)
         if h is None or not h.matches(A):
-            h = _PatternHandle(A, mtype)
+            h = _PatternHandle(A, mtype, precision == "single")
             self._handles[key] = h
         self._h = h
         self._gen = h.factorize(A)
@@ -256,16 +283,41 @@ class PardisoFactorization(Factorization):
 
     def _handle(self) -> _PatternHandle:
         if self._h.generation != self._gen:  # superseded by a later factorisation: take a private handle
-            self._h = _PatternHandle(self.matrix, self._h.mtype)
+            self._h = _PatternHandle(self.matrix, self._h.mtype, self._h.single)
             self._gen = self._h.factorize(self.matrix)
         return self._h
+
+    def _substitute(self, b, transpose: bool):
+        return self._handle().solver.solve(b, transpose and not self.symmetric)
 
     def _solve(self, b, transpose: bool):
         self.n_solves += 1
         b = np.asarray(b, float)
-        x = self._handle().solver.solve(b.reshape(b.shape[0], -1) if b.ndim > 1 else b,
-                                        transpose and not self.symmetric)
+        rhs = b.reshape(b.shape[0], -1) if b.ndim > 1 else b
+        x = self._substitute(rhs, transpose)
+        if self.precision == "single":
+            x = self._refine(rhs, x, transpose)
         return x.reshape(b.shape)
+
+    def _refine(self, b, x, transpose: bool):
+        A = self.matrix.T if transpose and not self.symmetric else self.matrix
+        nb = np.linalg.norm(b, axis=0)
+        nb = np.where(nb > 0, nb, 1.0)
+        previous = np.inf
+        for _ in range(self.SINGLE_MAX_SWEEPS):
+            r = b - A @ x
+            rel = float(np.max(np.linalg.norm(r, axis=0) / nb))
+            if rel <= self.SINGLE_RTOL:
+                return x
+            if rel > 0.5 * previous:  # not contracting: single precision is not enough for this matrix
+                break
+            previous = rel
+            x = x + self._substitute(r, transpose)
+            self.refinement_sweeps += 1
+        rel = float(np.max(np.linalg.norm(b - A @ x, axis=0) / nb))
+        if rel <= 100 * self.SINGLE_RTOL:
+            return x
+        raise SolverError(f"single-precision factorisation: refined solve stalls at relative residual {rel:.1e}")
 
     def solve(self, b):
         return self._solve(b, False)
@@ -319,15 +371,18 @@ def default_method() -> str:
     return "pardiso" if available("pardiso") else "superlu"
 
 
-def factorize(A: sp.spmatrix, method: str | None = None, symmetric: bool = False) -> Factorization:
-    """Factorise A; ``symmetric`` declares A = A^T (lets PARDISO use a symmetric indefinite factorisation)."""
+def factorize(A: sp.spmatrix, method: str | None = None, symmetric: bool = False,
+              precision: str = "double") -> Factorization:
+    """Factorise A; ``symmetric`` declares A = A^T (lets PARDISO use a symmetric indefinite factorisation);
+    ``precision="single"``: single-precision PARDISO factors with solves refined to double-precision accuracy
+    (:class:`PardisoFactorization`; the other backends factorise in double)."""
     method = method or default_method()
     if method not in BACKENDS:
         raise ValueError(f"unknown linear solver '{method}' (choose {', '.join(BACKENDS)})")
     if not available(method):
         method = "superlu"
     if method == "pardiso":
-        return PardisoFactorization(A, symmetric=symmetric)
+        return PardisoFactorization(A, symmetric=symmetric, precision=precision)
     return BACKENDS[method](sp.csr_matrix(A))
 
 

@@ -63,7 +63,7 @@ from typing import Mapping
 import numpy as np
 
 from ..errors import ConvergenceError, InputError, SolverError
-from .linear_solver import Factorization, LaggedKrylovSolver, factorize
+from .linear_solver import PRECISIONS, Factorization, LaggedKrylovSolver, factorize
 from .problem import Inputs, Linearization, MechanicsProblem
 
 log = logging.getLogger(__name__)
@@ -97,10 +97,20 @@ class NewtonOptions:
     reuse_factorization: bool = True
     krylov_rtol: float = 1e-13
     krylov_max_iter: int = 20
+    #: "single": factorise K in single precision (PARDISO; about half the time) and refine each solve in double
+    #: precision to the accuracy of a double-precision factorisation; a refinement that stalls refactorises in
+    #: double for the rest of the solve.  "double": double-precision factors.  "auto": single for symmetric
+    #: tangents (the LDL^T factorisation of the Dirichlet/spring problems: 1.8x faster at N = 8 of the shear
+    #: cube, same iterates), double for the non-symmetric ones (follower pressure: the LU with pivot
+    #: perturbation needs so many refinement sweeps that single precision is slower on the LV)
+    factorization_precision: str = "auto"
 
     def __post_init__(self):
         if self.merit not in MERITS:
             raise InputError(f"unknown Newton merit '{self.merit}'", field="merit", fix=f"choose {' or '.join(MERITS)}")
+        if self.factorization_precision not in PRECISIONS + ("auto",):
+            raise InputError(f"unknown factorisation precision '{self.factorization_precision}'",
+                             field="factorization_precision", fix=f"choose auto, {' or '.join(PRECISIONS)}")
 
 
 @dataclass
@@ -210,8 +220,7 @@ def newton_solve(problem: MechanicsProblem, w0: np.ndarray, inputs: Inputs | Non
         if lifted is None:
             w = target
             return result()
-        w, fac = lifted
-        n_fact = 1
+        w, fac, n_fact = lifted
         damping.append(1.0)
     with clock("evaluation"):
         lin = problem.evaluate(w, inputs)
@@ -226,6 +235,7 @@ def newton_solve(problem: MechanicsProblem, w0: np.ndarray, inputs: Inputs | Non
     # preconditioner of the GMRES steps: the lifted step's factorisation, else the one handed in
     lagged = (fac or factorization) if opt.reuse_factorization else None
     lag_allowed = opt.reuse_factorization
+    precision = _precision(problem, opt)
     step_solver = None
     last = None  # (dw, dw_bar, lambda) of a damped previous iteration, for the a-priori damping estimate
     watchdog = opt.watchdog if opt.line_search else 0
@@ -259,12 +269,10 @@ def newton_solve(problem: MechanicsProblem, w0: np.ndarray, inputs: Inputs | Non
                 dw, lag_allowed = None, False
         if dw is None:
             try:
-                with clock("factorization"):
-                    fac = factorize(K, opt.linear_solver, symmetric=problem.symmetric_tangent)
-                n_fact += 1
+                fac, dw, precision, k = _factor_solve(problem, K, R, opt, clock, precision)
+                n_fact += k
                 step_solver = fac
-                with clock("linear_solve"):
-                    dw = -fac.solve(R)
+                dw = -dw
             except SolverError as exc:
                 log.debug("linear solve failed: %s", exc)
                 lin = None
@@ -380,8 +388,8 @@ def _line_search(problem: MechanicsProblem, w, dw, R, rn, fac, inputs, opt: Newt
 
 
 def _lifted_step(problem: MechanicsProblem, w, target, jump, inputs, opt: NewtonOptions, clock: _Clock):
-    """(w + dw, factorisation) with dw_D = jump and K_FF dw_F = -R_F - K_FD jump (None if the step inverts
-    elements or the solve fails).  K_FF comes from the problem's fixed pattern, K_FD jump from the point
+    """(w + dw, factorisation, factorisations done) with dw_D = jump and K_FF dw_F = -R_F - K_FD jump (None if
+    the step inverts elements or the solve fails).  K_FF comes from the problem's fixed pattern, K_FD jump from the point
     tangents without assembling the constrained columns."""
     free = problem.free
     with clock("evaluation"):
@@ -392,17 +400,39 @@ def _lifted_step(problem: MechanicsProblem, w, target, jump, inputs, opt: Newton
     with clock("tangent"):
         K = lin.tangent()
     try:
-        with clock("factorization"):
-            fac = factorize(K, opt.linear_solver, symmetric=problem.symmetric_tangent)
-        with clock("linear_solve"):
-            dwF = fac.solve(rhs)
+        fac, dwF, _, n_fact = _factor_solve(problem, K, rhs, opt, clock, _precision(problem, opt))
     except SolverError:
         return None
     out = target.copy()
     out[free] = w[free] + dwF
     if not np.all(np.isfinite(out)) or problem.min_jacobian(out) <= 0:
         return None
-    return out, fac
+    return out, fac, n_fact
+
+
+def _precision(problem: MechanicsProblem, opt: NewtonOptions) -> str:
+    if opt.factorization_precision != "auto":
+        return opt.factorization_precision
+    return "single" if problem.symmetric_tangent else "double"
+
+
+def _factor_solve(problem: MechanicsProblem, K, rhs, opt: NewtonOptions, clock: _Clock, precision: str):
+    """(factorisation, K^{-1} rhs, precision for the next factorisations, factorisations done): a
+    single-precision factorisation whose refined solve stalls is replaced by a double-precision one, and
+    the rest of the solve stays in double."""
+    done = 0
+    while True:
+        with clock("factorization"):
+            fac = factorize(K, opt.linear_solver, symmetric=problem.symmetric_tangent, precision=precision)
+        done += 1
+        try:
+            with clock("linear_solve"):
+                return fac, fac.solve(rhs), precision, done
+        except SolverError as exc:
+            if precision == "double":
+                raise
+            log.debug("%s: refactorising in double precision", exc)
+            precision = "double"
 
 
 def _input_key(inputs: Mapping[str, np.ndarray]) -> str:
