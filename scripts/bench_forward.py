@@ -9,8 +9,9 @@ in both codes); one thread.
 Ours (cardiac_nlp): one Newton solve from the unloaded state (no continuation), its iterations and time per
 iteration, and -- timed separately at the solution, best of ``--repeat`` -- the assembly of one iteration
 (point state, material kernels, residual and tangent into the fixed pattern), the PARDISO numeric
-refactorisation (symbolic analysis reused), the solve, and ``overhead`` = time per iteration / (assembly +
-refactorisation).  ``ovhRun`` is the same ratio with the floor timed inside the Newton solve itself (its mean
+refactorisation (symbolic analysis reused; in the precision Newton uses -- single with refined solves for
+these symmetric tangents -- and, in the JSON, in double), the solve (refinement included), and ``overhead`` =
+time per iteration / (assembly + refactorisation).  ``ovhRun`` is the same ratio with the floor timed inside the Newton solve itself (its mean
 evaluation, tangent assembly and factorisation, ``NewtonResult.seconds``): insensitive to load that changes
 between the solve and the separate timings; its remainder is the solves, the extra evaluations (line search,
 final residual), a failed GMRES attempt and bookkeeping.
@@ -47,7 +48,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from cardiac_nlp.materials import ConstitutiveModel, get_law  # noqa: E402
 from cardiac_nlp.mechanics import linear_solver as ls  # noqa: E402
 from cardiac_nlp.mechanics.boundary import DirichletBC  # noqa: E402
-from cardiac_nlp.mechanics.newton import NewtonOptions, newton_solve  # noqa: E402
+from cardiac_nlp.mechanics.newton import NewtonOptions, newton_solve, resolved_precision  # noqa: E402
 from cardiac_nlp.mechanics.problem import MechanicsProblem  # noqa: E402
 from cardiac_nlp.mesh import box_mesh  # noqa: E402
 
@@ -155,17 +156,23 @@ def bench_ours(n: int, law: str = "ho", backends=("pardiso", "superlu"), repeat:
         if not ls.available(method):
             continue
         if method == "pardiso":
+            # at the precision Newton factorises in (single for the symmetric tangents), and in double
+            prec = resolved_precision(pb, NewtonOptions())
             ls.PardisoFactorization._handles.clear()
             t0 = time.perf_counter()
-            f = ls.factorize(K, "pardiso", symmetric=pb.symmetric_tangent)
+            f = ls.factorize(K, "pardiso", symmetric=pb.symmetric_tangent, precision=prec)
             first = time.perf_counter() - t0
-            refac, f = _best(lambda: ls.factorize(K, "pardiso", symmetric=pb.symmetric_tangent), repeat)
-            refac_cpu, f = _best(lambda: ls.factorize(K, "pardiso", symmetric=pb.symmetric_tangent), repeat,
-                                 time.process_time)
+            refac, f = _best(lambda: ls.factorize(K, "pardiso", symmetric=pb.symmetric_tangent, precision=prec),
+                             repeat)
+            refac_cpu, f = _best(lambda: ls.factorize(K, "pardiso", symmetric=pb.symmetric_tangent,
+                                                      precision=prec), repeat, time.process_time)
             solve, _ = _best(lambda: f.solve(R), repeat)
             fact["pardiso"] = {"analysis+factor_s": first, "factor_s": refac, "factor_cpu_s": refac_cpu,
-                               "solve_s": solve,
+                               "solve_s": solve, "precision": prec,
                                "mtype": "symmetric indefinite" if pb.symmetric_tangent else "non-symmetric"}
+            if prec != "double":
+                fact["pardiso"]["factor_double_s"], _ = _best(
+                    lambda: ls.factorize(K, "pardiso", symmetric=pb.symmetric_tangent), repeat)
         else:
             tf, f = _best(lambda: ls.factorize(K, method), repeat)
             solve, _ = _best(lambda: f.solve(R), repeat)

@@ -74,6 +74,8 @@ MERITS = ("natural", "residual")
 #: equilibrium).  Slender structures give ratios above 1 for predictions that still save iterations.
 PREDICTOR_MAX_THETA = 10.0
 PREDICTORS = ("tangent", "secant", "none")
+#: smallest symmetric problem (free dofs) that Newton factorises in single precision by default
+SINGLE_PRECISION_MIN_DOFS = 20_000
 
 
 @dataclass
@@ -100,9 +102,12 @@ class NewtonOptions:
     #: "single": factorise K in single precision (PARDISO; about half the time) and refine each solve in double
     #: precision to the accuracy of a double-precision factorisation; a refinement that stalls refactorises in
     #: double for the rest of the solve.  "double": double-precision factors.  "auto": single for symmetric
-    #: tangents (the LDL^T factorisation of the Dirichlet/spring problems: 1.8x faster at N = 8 of the shear
-    #: cube, same iterates), double for the non-symmetric ones (follower pressure: the LU with pivot
-    #: perturbation needs so many refinement sweeps that single precision is slower on the LV)
+    #: tangents of at least ``SINGLE_PRECISION_MIN_DOFS`` free dofs, where the factorisation dominates (the
+    #: LDL^T of the Dirichlet/spring problems: shear cube N = 12, 49,072 dofs, 19-24 % less time per Newton
+    #: iteration, same iterates), double otherwise: on small problems the refinement sweeps of the many
+    #: adjoint and Gauss-Newton solves per factorisation cost more than the factorisation saves (the reduced
+    #: shear fit at N = 2 took 1.8x longer), and the LV's non-symmetric LU with pivot perturbation needs so many
+    #: sweeps that single precision made its inflation slower
     factorization_precision: str = "auto"
 
     def __post_init__(self):
@@ -204,6 +209,7 @@ def newton_solve(problem: MechanicsProblem, w0: np.ndarray, inputs: Inputs | Non
     n_fact, n_krylov = 0, 0
     rn = float("inf")
     lin = None
+    precision = resolved_precision(problem, opt)
 
     def result(converged: bool = False) -> NewtonResult:
         # failures clear ``lin`` first: their last evaluation is of no use to the caller
@@ -215,12 +221,12 @@ def newton_solve(problem: MechanicsProblem, w0: np.ndarray, inputs: Inputs | Non
     if np.any(jump != 0):
         # first Newton step with the Dirichlet increment lifted into the interior (avoids inverted elements)
         it = 1
-        lifted = _lifted_step(problem, w, target, jump, inputs, opt, clock)
+        lifted = _lifted_step(problem, w, target, jump, inputs, opt, clock, precision)
         n_eval += 1
         if lifted is None:
             w = target
             return result()
-        w, fac, n_fact = lifted
+        w, fac, n_fact, precision = lifted
         damping.append(1.0)
     with clock("evaluation"):
         lin = problem.evaluate(w, inputs)
@@ -235,7 +241,6 @@ def newton_solve(problem: MechanicsProblem, w0: np.ndarray, inputs: Inputs | Non
     # preconditioner of the GMRES steps: the lifted step's factorisation, else the one handed in
     lagged = (fac or factorization) if opt.reuse_factorization else None
     lag_allowed = opt.reuse_factorization
-    precision = _precision(problem, opt)
     step_solver = None
     last = None  # (dw, dw_bar, lambda) of a damped previous iteration, for the a-priori damping estimate
     watchdog = opt.watchdog if opt.line_search else 0
@@ -387,9 +392,10 @@ def _line_search(problem: MechanicsProblem, w, dw, R, rn, fac, inputs, opt: Newt
     return _Step(None, None, lam, n)
 
 
-def _lifted_step(problem: MechanicsProblem, w, target, jump, inputs, opt: NewtonOptions, clock: _Clock):
-    """(w + dw, factorisation, factorisations done) with dw_D = jump and K_FF dw_F = -R_F - K_FD jump (None if
-    the step inverts elements or the solve fails).  K_FF comes from the problem's fixed pattern, K_FD jump from the point
+def _lifted_step(problem: MechanicsProblem, w, target, jump, inputs, opt: NewtonOptions, clock: _Clock,
+                 precision: str):
+    """(w + dw, factorisation, factorisations done, precision for the next ones) with dw_D = jump and
+    K_FF dw_F = -R_F - K_FD jump (None if the step inverts elements or the solve fails).  K_FF comes from the problem's fixed pattern, K_FD jump from the point
     tangents without assembling the constrained columns."""
     free = problem.free
     with clock("evaluation"):
@@ -400,20 +406,21 @@ def _lifted_step(problem: MechanicsProblem, w, target, jump, inputs, opt: Newton
     with clock("tangent"):
         K = lin.tangent()
     try:
-        fac, dwF, _, n_fact = _factor_solve(problem, K, rhs, opt, clock, _precision(problem, opt))
+        fac, dwF, precision, n_fact = _factor_solve(problem, K, rhs, opt, clock, precision)
     except SolverError:
         return None
     out = target.copy()
     out[free] = w[free] + dwF
     if not np.all(np.isfinite(out)) or problem.min_jacobian(out) <= 0:
         return None
-    return out, fac, n_fact
+    return out, fac, n_fact, precision
 
 
-def _precision(problem: MechanicsProblem, opt: NewtonOptions) -> str:
+def resolved_precision(problem: MechanicsProblem, opt: NewtonOptions) -> str:
+    """The factorisation precision Newton uses on ``problem`` ("auto" resolved)."""
     if opt.factorization_precision != "auto":
         return opt.factorization_precision
-    return "single" if problem.symmetric_tangent else "double"
+    return "single" if problem.symmetric_tangent and problem.n_free >= SINGLE_PRECISION_MIN_DOFS else "double"
 
 
 def _factor_solve(problem: MechanicsProblem, K, rhs, opt: NewtonOptions, clock: _Clock, precision: str):

@@ -207,38 +207,32 @@ numeric option), :meth:`solve` returns
             return True
         return self._guard(run)
 
-    def _eval_jac_g(self, n, x, new_x, m, nele, rows, cols, values, _):
-        def run():
-            if nele == 0:
-                return True
-            if not values:
-                np.ctypeslib.as_array(rows, shape=(nele,))[:] = self._jac[0]
-                np.ctypeslib.as_array(cols, shape=(nele,))[:] = self._jac[1]
-                return True
-            vals = np.asarray(self.obj.jacobian(self._x(n, x)), float).ravel()
-            if vals.size != nele:
-                raise SolverError(f"jacobian returned {vals.size} values for {nele} structural nonzeros")
-            np.ctypeslib.as_array(values, shape=(nele,))[:] = vals
+    def _sparse(self, nele, rows, cols, values, structure, evaluate, what: str) -> bool:
+        """Fill IPOPT's structure (``values`` NULL) or values buffer of a sparse callback."""
+        if nele == 0:
             return True
-        return self._guard(run)
+        if not values:
+            np.ctypeslib.as_array(rows, shape=(nele,))[:] = structure[0]
+            np.ctypeslib.as_array(cols, shape=(nele,))[:] = structure[1]
+            return True
+        vals = np.asarray(evaluate(), float).ravel()
+        if vals.size != nele:
+            raise SolverError(f"{what} returned {vals.size} values for {nele} structural nonzeros")
+        np.ctypeslib.as_array(values, shape=(nele,))[:] = vals
+        return True
+
+    def _eval_jac_g(self, n, x, new_x, m, nele, rows, cols, values, _):
+        return self._guard(lambda: self._sparse(nele, rows, cols, values, self._jac,
+                                                lambda: self.obj.jacobian(self._x(n, x)), "jacobian"))
 
     def _eval_h(self, n, x, new_x, obj_factor, m, lam, new_lam, nele, rows, cols, values, _):
-        def run():
-            if self._hess is None:
-                return False
-            if nele == 0:
-                return True
-            if not values:
-                np.ctypeslib.as_array(rows, shape=(nele,))[:] = self._hess[0]
-                np.ctypeslib.as_array(cols, shape=(nele,))[:] = self._hess[1]
-                return True
+        def evaluate():
             mult = np.ctypeslib.as_array(lam, shape=(m,)).copy() if m else np.zeros(0)
-            vals = np.asarray(self.obj.hessian(self._x(n, x), mult, float(obj_factor)), float).ravel()
-            if vals.size != nele:
-                raise SolverError(f"hessian returned {vals.size} values for {nele} structural nonzeros")
-            np.ctypeslib.as_array(values, shape=(nele,))[:] = vals
-            return True
-        return self._guard(run)
+            return self.obj.hessian(self._x(n, x), mult, float(obj_factor))
+
+        if self._hess is None:
+            return False
+        return self._guard(lambda: self._sparse(nele, rows, cols, values, self._hess, evaluate, "hessian"))
 
     def _intermediate(self, alg_mod, iter_count, obj_value, inf_pr, inf_du, mu, d_norm, reg, alpha_du,
                       alpha_pr, ls_trials, _):
