@@ -314,7 +314,8 @@ class PardisoFactorization(Factorization):
             previous = rel
             x = x + self._substitute(r, transpose)
             self.refinement_sweeps += 1
-        rel = float(np.max(np.linalg.norm(b - A @ x, axis=0) / nb))
+        else:  # out of sweeps: the residual of the last update
+            rel = float(np.max(np.linalg.norm(b - A @ x, axis=0) / nb))
         if rel <= 100 * self.SINGLE_RTOL:
             return x
         raise SolverError(f"single-precision factorisation: refined solve stalls at relative residual {rel:.1e}")

@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from cyipopt import CyIpoptEvaluationError
 
 from cardiac_nlp.errors import SolverError
 
@@ -79,14 +80,11 @@ def _candidates() -> list[str]:
     env = os.environ.get("CARDIAC_NLP_LIBIPOPT")
     if env:
         return [env]
+    import cyipopt
+    site = Path(cyipopt.__file__).resolve().parents[1]
     found: list[str] = []
-    try:
-        import cyipopt
-        site = Path(cyipopt.__file__).resolve().parents[1]
-        for folder in ("cyipopt_wheels.libs", "cyipopt.libs"):
-            found += sorted(str(p) for p in (site / folder).glob("libipopt*.so*"))
-    except ImportError:
-        pass
+    for folder in ("cyipopt_wheels.libs", "cyipopt.libs"):
+        found += sorted(str(p) for p in (site / folder).glob("libipopt*.so*"))
     name = ctypes.util.find_library("ipopt")
     if name:
         found.append(name)
@@ -131,22 +129,13 @@ def _ptr(a: np.ndarray):
     return a.ctypes.data_as(_c_double_p)
 
 
-def _evaluation_error() -> type[BaseException]:
-    try:
-        from cyipopt import CyIpoptEvaluationError
-        return CyIpoptEvaluationError
-    except ImportError:  # pragma: no cover - cyipopt is a dependency
-        return ArithmeticError
-
-
 class IpoptCProblem:
     """``cyipopt.Problem``'s interface on IPOPT's C API (module docstring).
 
     ``problem_obj`` provides the callbacks; ``lb``/``ub``/``cl``/``cu`` the variable and constraint bounds
     (|bound| >= 1e19: none).  :meth:`add_option` takes IPOPT options by their type (an integer also for a
-numeric option), :meth:`solve` returns
-    ``(x, info)`` with cyipopt's ``info`` keys (``x, g, obj_val, mult_g, mult_x_L, mult_x_U, status,
-    status_msg``).
+    numeric option), :meth:`solve` returns ``(x, info)`` with cyipopt's ``info`` keys (``x, g, obj_val,
+    mult_g, mult_x_L, mult_x_U, status, status_msg``).
     """
 
     def __init__(self, n: int, m: int, problem_obj: Any, lb, ub, cl=(), cu=()):
@@ -155,7 +144,6 @@ numeric option), :meth:`solve` returns
         self.cl, self.cu = (np.ascontiguousarray(v, dtype=float).reshape(self.m) for v in (cl, cu))
         self.options: list[tuple[str, Any]] = []
         self._error: BaseException | None = None
-        self._eval_error = _evaluation_error()
         jr, jc = (np.asarray(v, dtype=np.int32).ravel() for v in problem_obj.jacobianstructure()) \
             if self.m else (np.zeros(0, np.int32),) * 2
         if jr.shape != jc.shape:
@@ -178,7 +166,7 @@ numeric option), :meth:`solve` returns
             return False
         try:
             return bool(fn())
-        except self._eval_error:
+        except CyIpoptEvaluationError:
             return False
         except BaseException as exc:  # re-raised by solve()
             self._error = exc
@@ -269,7 +257,7 @@ numeric option), :meth:`solve` returns
                 if not ok:
                     raise SolverError(f"IPOPT rejected the option {key} = {value!r}")
             lib.SetIntermediateCallback(handle, intermediate)
-            x = np.array(x0, dtype=float).reshape(self.n).copy()
+            x = np.array(x0, dtype=float).reshape(self.n)
             g = np.zeros(self.m)
             obj = np.zeros(1)
             mult_g = _start(lagrange, self.m)
