@@ -19,7 +19,9 @@ IPOPT (:func:`minimize_ipopt`)
   ``cyipopt.CyIpoptEvaluationError``: IPOPT cuts the step and tries a shorter one.  The start itself must
   be solvable (the error propagates).
 * The objective is scaled by 1 / f(x0) (``obj_scaling_factor``), so ``tol`` is relative to the initial
-  misfit; ``options`` are passed verbatim to IPOPT and win over :data:`IPOPT_DEFAULTS`.
+  misfit -- unless f(x0) <= :data:`ZERO_OBJECTIVE`: a start at a zero-residual minimum (clean synthetic
+  data, started at the truth), whose rounding-level gradient that scaling would blow up into a search
+  IPOPT cannot finish; ``options`` are passed verbatim to IPOPT and win over :data:`IPOPT_DEFAULTS`.
 * ``history``: one entry per IPOPT iteration (from the ``intermediate`` callback), with the iterate's
   controls when there are at most :data:`HISTORY_MAX_CONTROLS` of them.
 
@@ -80,6 +82,8 @@ IPOPT_DEFAULTS: dict[str, Any] = {"tol": 1e-8, "acceptable_tol": 1e-6, "acceptab
 SLSQP_DEFAULTS: dict[str, Any] = {"maxiter": 200, "ftol": 1e-15}
 #: history entries carry the iterate's controls up to this many controls
 HISTORY_MAX_CONTROLS = 64
+#: a start misfit at or below this is a zero-residual minimum: the objective is not scaled by 1 / f(x0)
+ZERO_OBJECTIVE = 1e-20
 #: largest n for which ``hessian="exact"`` assembles the Hessian from n Hessian-vector products
 HESSP_MAX_CONTROLS = 200
 
@@ -316,7 +320,7 @@ def _solve_ipopt(rf, obj, x0, lo, hi, hessian, pattern, options, started, stats0
                               ub=np.where(np.isfinite(hi), hi, 1e20), cl=np.zeros(0), cu=np.zeros(0))
     cb.problem = problem
     opts = dict(IPOPT_DEFAULTS)
-    opts["obj_scaling_factor"] = 1.0 / f0 if f0 > 0 else 1.0
+    opts["obj_scaling_factor"] = 1.0 / f0 if f0 > ZERO_OBJECTIVE else 1.0
     if hessian == "limited-memory":
         opts["hessian_approximation"] = "limited-memory"
     opts.update(options or {})
@@ -357,7 +361,7 @@ def _solve_slsqp(rf, obj, x0, lo, hi, options, started, stats0) -> FitResult:
 
     sc = obj.scaling
     f0 = obj.f(x0)
-    scale = 1.0 / max(f0, 1e-300)
+    scale = 1.0 / f0 if f0 > ZERO_OBJECTIVE else 1.0
     penalty = 100.0 * f0 + 1.0
     history: list[dict] = []
     controls = rf.controls
