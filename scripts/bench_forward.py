@@ -48,7 +48,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from cardiac_nlp.materials import ConstitutiveModel, get_law  # noqa: E402
 from cardiac_nlp.mechanics import linear_solver as ls  # noqa: E402
 from cardiac_nlp.mechanics.boundary import DirichletBC  # noqa: E402
-from cardiac_nlp.mechanics.newton import NewtonOptions, newton_solve, resolved_precision  # noqa: E402
+from cardiac_nlp.mechanics.newton import NewtonOptions, newton_solve, resolved_factorization  # noqa: E402
 from cardiac_nlp.mechanics.problem import MechanicsProblem  # noqa: E402
 from cardiac_nlp.mesh import box_mesh  # noqa: E402
 
@@ -157,7 +157,7 @@ def bench_ours(n: int, law: str = "ho", backends=("pardiso", "superlu"), repeat:
             continue
         if method == "pardiso":
             # at the precision Newton factorises in (single for the symmetric tangents), and in double
-            prec = resolved_precision(pb, NewtonOptions())
+            prec = resolved_factorization(pb, NewtonOptions()).precision
             ls.PardisoFactorization._handles.clear()
             t0 = time.perf_counter()
             f = ls.factorize(K, "pardiso", symmetric=pb.symmetric_tangent, precision=prec)

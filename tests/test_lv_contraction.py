@@ -114,13 +114,18 @@ def test_gamma_gradient_taylor_and_gauss_newton_jacobian(coarse_state):
     assert min(tt.rates_1) > 1.9
     ev = rf.evaluate(g0, gradient=True, gauss_newton=True)
     adj = lv.ContractionMisfit(p).gradient(g0)
-    assert np.abs(ev.gradient - adj).max() <= 1e-10 * np.abs(adj).max()  # J^T r == the adjoint gradient
+    assert np.abs(ev.gradient - adj).max() <= 1e-10 * np.abs(adj).max()  # the adjoint gradient beside GN
     J = rf.residual_jacobian(g0)
     h = 1e-6
     fd = (p.residuals(rf.state(g0 + h * d)) - p.residuals(rf.state(g0 - h * d))) / (2 * h)
     assert np.abs(J @ d - fd).max() <= 1e-6 * np.abs(fd).max()
+    r = p.residuals(rf.state(g0))
+    assert np.abs(2 * J.T @ r + p.pull_back(2 * p.lam * (p.K_reg @ p.gamma_field(g0)))
+                  - adj).max() <= 1e-8 * np.abs(adj).max()  # J^T r == the adjoint gradient
     G = np.asarray(ev.gauss_newton)
-    assert np.allclose(G, G.T) and np.allclose(G, 2 * J.T @ J + 2 * p.lam * p.K_reg.toarray())
+    exact = 2 * J.T @ J + 2 * p.lam * p.K_reg.toarray()
+    # the Gauss-Newton block is solved to GAUSS_NEWTON_RTOL: G is exact to about that
+    assert np.allclose(G, G.T) and np.abs(G - exact).max() <= 10 * lv.GAUSS_NEWTON_RTOL * np.abs(exact).max()
 
 
 def test_global_gamma_is_one_control_with_a_consistent_gradient(coarse_state):

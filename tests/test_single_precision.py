@@ -7,7 +7,7 @@ from cardiac_nlp.errors import InputError, SolverError
 from cardiac_nlp.materials import ConstitutiveModel, get_law
 from cardiac_nlp.mechanics import linear_solver as ls
 from cardiac_nlp.mechanics.boundary import DirichletBC
-from cardiac_nlp.mechanics.newton import NewtonOptions, newton_solve, resolved_precision
+from cardiac_nlp.mechanics.newton import NewtonOptions, newton_solve, resolved_factorization
 from cardiac_nlp.mechanics.problem import MechanicsProblem
 from cardiac_nlp.mesh import box_mesh
 
@@ -51,7 +51,7 @@ def test_newton_in_single_precision_follows_the_double_precision_iterates():
     target = pb.inputs["dirichlet:x1"].copy()
     pb.inputs = pb.with_inputs({"dirichlet:x1": np.zeros_like(target)})
     runs = {p: newton_solve(pb, pb.zero_state(), pb.with_inputs({"dirichlet:x1": target}),
-                            NewtonOptions(factorization_precision=p, linear_solver="pardiso"))
+                            NewtonOptions(factorization_precision=p, linear_solver="pardiso", forcing=0.0))
             for p in ("double", "single")}
     assert runs["single"].converged and runs["double"].converged
     assert runs["single"].iterations == runs["double"].iterations
@@ -61,16 +61,42 @@ def test_newton_in_single_precision_follows_the_double_precision_iterates():
     assert set(runs["single"].seconds) == {"evaluation", "tangent", "factorization", "linear_solve"}
 
 
+def test_inexact_newton_saves_substitutions_and_keeps_the_iterates(monkeypatch):
+    pb = _cube()
+    target = pb.inputs["dirichlet:x1"].copy()
+    subs = []
+    original = ls.PardisoFactorization._substitute
+
+    def counted(self, b, transpose):
+        subs[-1] += 1
+        return original(self, b, transpose)
+
+    monkeypatch.setattr(ls.PardisoFactorization, "_substitute", counted)
+    runs = {}
+    for forcing in (0.0, 1e-2):
+        subs.append(0)
+        pb.inputs = pb.with_inputs({"dirichlet:x1": np.zeros_like(target)})
+        runs[forcing] = newton_solve(pb, pb.zero_state(), pb.with_inputs({"dirichlet:x1": target}),
+                                     NewtonOptions(factorization_precision="single", linear_solver="pardiso",
+                                                   forcing=forcing, reuse_factorization=False))
+    exact, inexact = runs[0.0], runs[1e-2]
+    assert inexact.converged and inexact.iterations == exact.iterations
+    assert np.linalg.norm(inexact.w - exact.w) <= 1e-12 * np.linalg.norm(exact.w)
+    assert subs[1] < subs[0]  # fewer refinement sweeps for the early, loose steps
+    # the loosest step is still much more exact than the quadratic convergence needs
+    np.testing.assert_allclose(inexact.history[:3], exact.history[:3], rtol=1e-3)
+
+
 def test_newton_falls_back_to_double_when_the_refinement_stalls(monkeypatch):
     pb = _cube(2)
     target = pb.inputs["dirichlet:x1"].copy()
     pb.inputs = pb.with_inputs({"dirichlet:x1": np.zeros_like(target)})
     ref = newton_solve(pb, pb.zero_state(), pb.with_inputs({"dirichlet:x1": target}),
-                       NewtonOptions(factorization_precision="double", linear_solver="pardiso"))
+                       NewtonOptions(factorization_precision="double", linear_solver="pardiso", forcing=0.0))
     monkeypatch.setattr(ls.PardisoFactorization, "SINGLE_MAX_SWEEPS", 0)  # every refined solve "stalls"
     monkeypatch.setattr(ls.PardisoFactorization, "SINGLE_RTOL", 0.0)
     res = newton_solve(pb, pb.zero_state(), pb.with_inputs({"dirichlet:x1": target}),
-                       NewtonOptions(factorization_precision="single", linear_solver="pardiso"))
+                       NewtonOptions(factorization_precision="single", linear_solver="pardiso", forcing=0.0))
     assert res.converged and res.iterations == ref.iterations
     assert res.factorizations == ref.factorizations + 1  # the one single-precision attempt, then double
     assert np.linalg.norm(res.w - ref.w) <= 1e-13 * np.linalg.norm(ref.w)
@@ -78,7 +104,7 @@ def test_newton_falls_back_to_double_when_the_refinement_stalls(monkeypatch):
 
 def test_auto_precision_by_symmetry_and_size():
     small = _cube(2)
-    assert resolved_precision(small, NewtonOptions()) == "double"
-    assert resolved_precision(small, NewtonOptions(factorization_precision="single")) == "single"
+    assert resolved_factorization(small, NewtonOptions()).precision == "double"
+    assert resolved_factorization(small, NewtonOptions(factorization_precision="single")).precision == "single"
     with pytest.raises(InputError, match="precision"):
         NewtonOptions(factorization_precision="half")

@@ -43,11 +43,19 @@ class Factorization:
         """True while solves need no new factorisation (always, except for a superseded PARDISO one)."""
         return True
 
-    def solve(self, b: np.ndarray) -> np.ndarray:  # pragma: no cover - interface
+    def solve(self, b: np.ndarray, rtol: float | None = None) -> np.ndarray:  # pragma: no cover - interface
+        """A^{-1} b.  ``rtol``: the relative residual ||b - A x|| / ||b|| the caller needs (an inexact Newton
+        step); None: as exact as the factorisation can be.  Only refined solves (single precision, symmetric
+        part) stop earlier for it; a direct solve with exact factors is at least that exact anyway."""
         raise NotImplementedError
 
-    def solve_transpose(self, b: np.ndarray) -> np.ndarray:  # pragma: no cover - interface
+    def solve_transpose(self, b: np.ndarray, rtol: float | None = None) -> np.ndarray:  # pragma: no cover
         raise NotImplementedError
+
+    def precondition(self, b: np.ndarray, transpose: bool = False) -> np.ndarray:
+        """An approximation of A^{-1} b (or A^{-T} b) by one substitution with the factors as they are, for
+        preconditioning and refinement against another matrix; the exact solve for exact factors."""
+        return self.solve_transpose(b) if transpose else self.solve(b)
 
 
 class SuperLUFactorization(Factorization):
@@ -60,11 +68,11 @@ class SuperLUFactorization(Factorization):
         except RuntimeError as exc:
             raise SolverError(f"singular tangent matrix ({exc})") from exc
 
-    def solve(self, b):
+    def solve(self, b, rtol=None):
         self.n_solves += 1
         return self._lu.solve(np.asarray(b, float))
 
-    def solve_transpose(self, b):
+    def solve_transpose(self, b, rtol=None):
         self.n_solves += 1
         return self._lu.solve(np.asarray(b, float), trans="T")
 
@@ -206,19 +214,28 @@ _PARDISO_ERRORS = {-1: ": input inconsistent", -2: ": not enough memory", -3: ":
 class _PatternHandle:
     """One PARDISO instance per sparsity pattern (and matrix type), shared by the factorisations of the
     successive tangents of a Newton solve; for symmetric matrices it also holds the positions of the upper
-    triangle in the full CSR data."""
+    triangle in the full CSR data.  ``symmetric_part``: the matrices are non-symmetric with a symmetric
+    pattern, and what is factorised is their symmetric part (A + A^T) / 2 (``mirror``: the position of
+    A[j, i] for each upper-triangle entry A[i, j])."""
 
-    def __init__(self, A: sp.csr_matrix, mtype: int, single: bool = False):
+    def __init__(self, A: sp.csr_matrix, mtype: int, single: bool = False, symmetric_part: bool = False):
         self.mtype = mtype
         self.single = single
+        self.symmetric_part = symmetric_part
         self.full_indptr = A.indptr
         self.full_indices = A.indices
+        self.mirror = None
         if mtype == -2:
             rows = np.repeat(np.arange(A.shape[0], dtype=np.int32), np.diff(A.indptr))
             upper = A.indices >= rows
             self.upper = np.flatnonzero(upper)
+            if symmetric_part:
+                order = np.lexsort((rows, A.indices))  # the entries in the CSR order of A^T
+                if not (np.array_equal(rows[order], A.indices) and np.array_equal(A.indices[order], rows)):
+                    raise SolverError("the symmetric part needs a structurally symmetric matrix")
+                self.mirror = order[self.upper]
             indptr = np.concatenate([[0], np.cumsum(np.bincount(rows[upper], minlength=A.shape[0]))])
-            self.solver = _MKLPardiso(indptr, A.indices[self.upper], mtype, A.data[self.upper], single)
+            self.solver = _MKLPardiso(indptr, A.indices[self.upper], mtype, self.values(A), single)
         else:
             self.upper = None
             self.solver = _MKLPardiso(A.indptr, A.indices, mtype, A.data, single)
@@ -230,7 +247,11 @@ class _PatternHandle:
                 and np.array_equal(A.indptr, self.full_indptr) and np.array_equal(A.indices, self.full_indices))
 
     def values(self, A) -> np.ndarray:
-        return A.data if self.upper is None else A.data[self.upper]
+        if self.upper is None:
+            return A.data
+        if self.mirror is None:
+            return A.data[self.upper]
+        return 0.5 * (A.data[self.upper] + A.data[self.mirror])
 
     def factorize(self, A) -> int:
         return self.solver.factorize(self.values(A))
@@ -246,19 +267,27 @@ class PardisoFactorization(Factorization):
     holds one numeric factorisation at a time, so a factorisation that has been superseded by a later one
     re-factorises privately when it is used again (e.g. by an adjoint solve after another Newton solve).
 
-    ``precision="single"``: the factors are computed in single precision (about half the time and memory
-    of the double-precision ones) and every solve is refined in double precision against the matrix
-    (x += F^{-1}(b - A x)) until the relative residual is below ``SINGLE_RTOL``, so that ``solve`` is as
-    exact as with double-precision factors; a refinement that stalls (A too ill-conditioned for single
-    precision, kappa(A) ~ 1e7 or more) raises :class:`SolverError` -- the caller refactorises in double.
+    Two inexact factorisations, whose solves are refined in double precision against the matrix
+    (x += F^{-1}(b - A x)) until the relative residual is below ``SINGLE_RTOL`` -- as exact as a direct solve --
+    or below the ``rtol`` the caller asks for, if larger:
+
+    * ``precision="single"``: the factors are computed in single precision (about half the time and memory of
+      the double-precision ones; one substitution often reaches 1e-5 alone);
+    * ``symmetric_part=True`` (non-symmetric A with a symmetric pattern): the symmetric indefinite LDL^T of
+      (A + A^T) / 2 instead of the LU of A.  For tangents that are symmetric but for a follower pressure (the
+      ventricle: ||A - A^T|| ~ 3e-4 ||A||) it is half the cost of the LU and each sweep gains about three
+      digits.
+
+    A refinement that stalls (A too ill-conditioned for single precision, kappa(A) ~ 1e7 or more, or too far
+    from symmetric) raises :class:`SolverError` -- the caller refactorises exactly.
     """
     method = "pardiso"
-    _handles: dict[tuple[int, int, str], _PatternHandle] = {}
+    _handles: dict[tuple, _PatternHandle] = {}
     #: relative residual of a refined single-precision solve, and its maximum number of sweeps
     SINGLE_RTOL = 1e-14
     SINGLE_MAX_SWEEPS = 8
 
-    def __init__(self, A, symmetric: bool = False, precision: str = "double"):
+    def __init__(self, A, symmetric: bool = False, precision: str = "double", symmetric_part: bool = False):
         if precision not in PRECISIONS:
             raise ValueError(f"unknown factorisation precision '{precision}' (choose {', '.join(PRECISIONS)})")
         A = A if isinstance(A, sp.csr_matrix) else sp.csr_matrix(A)
@@ -266,13 +295,15 @@ class PardisoFactorization(Factorization):
             A = A.sorted_indices()
         super().__init__(A)
         self.symmetric = symmetric
+        self.symmetric_part = symmetric_part and not symmetric
         self.precision = precision
         self.refinement_sweeps = 0
-        mtype = -2 if symmetric else 11
-        key = (mtype, A.shape[0], precision)
+        self._refined = precision == "single" or self.symmetric_part
+        mtype = -2 if symmetric or self.symmetric_part else 11
+        key = (mtype, A.shape[0], precision, self.symmetric_part)
         h = self._handles.get(key)
         if h is None or not h.matches(A):
-            h = _PatternHandle(A, mtype, precision == "single")
+            h = _PatternHandle(A, mtype, precision == "single", self.symmetric_part)
             self._handles[key] = h
         self._h = h
         self._gen = h.factorize(A)
@@ -283,48 +314,40 @@ class PardisoFactorization(Factorization):
 
     def _handle(self) -> _PatternHandle:
         if self._h.generation != self._gen:  # superseded by a later factorisation: take a private handle
-            self._h = _PatternHandle(self.matrix, self._h.mtype, self._h.single)
+            self._h = _PatternHandle(self.matrix, self._h.mtype, self._h.single, self._h.symmetric_part)
             self._gen = self._h.factorize(self.matrix)
         return self._h
 
     def _substitute(self, b, transpose: bool):
-        return self._handle().solver.solve(b, transpose and not self.symmetric)
+        return self._handle().solver.solve(b, transpose and self._h.mtype != -2)
 
-    def _solve(self, b, transpose: bool):
+    def _solve(self, b, transpose: bool, rtol: float | None):
         self.n_solves += 1
         b = np.asarray(b, float)
         rhs = b.reshape(b.shape[0], -1) if b.ndim > 1 else b
         x = self._substitute(rhs, transpose)
-        if self.precision == "single":
-            x = self._refine(rhs, x, transpose)
+        if self._refined:
+            x = self._refine(rhs, x, transpose, self.SINGLE_RTOL if rtol is None else max(rtol, self.SINGLE_RTOL))
         return x.reshape(b.shape)
 
-    def _refine(self, b, x, transpose: bool):
+    def precondition(self, b, transpose=False):
+        b = np.asarray(b, float)
+        return self._substitute(b.reshape(b.shape[0], -1) if b.ndim > 1 else b, transpose).reshape(b.shape)
+
+    def _refine(self, b, x, transpose: bool, target: float):
         A = self.matrix.T if transpose and not self.symmetric else self.matrix
-        nb = np.linalg.norm(b, axis=0)
-        nb = np.where(nb > 0, nb, 1.0)
-        previous = np.inf
-        for _ in range(self.SINGLE_MAX_SWEEPS):
-            r = b - A @ x
-            rel = float(np.max(np.linalg.norm(r, axis=0) / nb))
-            if rel <= self.SINGLE_RTOL:
-                return x
-            if rel > 0.5 * previous:  # not contracting: single precision is not enough for this matrix
-                break
-            previous = rel
-            x = x + self._substitute(r, transpose)
-            self.refinement_sweeps += 1
-        else:  # out of sweeps: the residual of the last update
-            rel = float(np.max(np.linalg.norm(b - A @ x, axis=0) / nb))
-        if rel <= 100 * self.SINGLE_RTOL:
+        x, sweeps, rel = refine(A, lambda r: self._substitute(r, transpose), b, x, target, self.SINGLE_MAX_SWEEPS)
+        self.refinement_sweeps += sweeps
+        if rel <= max(target, 100 * self.SINGLE_RTOL):
             return x
-        raise SolverError(f"single-precision factorisation: refined solve stalls at relative residual {rel:.1e}")
+        kind = "symmetric-part" if self.symmetric_part else "single-precision"
+        raise SolverError(f"{kind} factorisation: refined solve stalls at relative residual {rel:.1e}")
 
-    def solve(self, b):
-        return self._solve(b, False)
+    def solve(self, b, rtol=None):
+        return self._solve(b, False, rtol)
 
-    def solve_transpose(self, b):
-        return self._solve(b, True)
+    def solve_transpose(self, b, rtol=None):
+        return self._solve(b, True, rtol)
 
 
 class UmfpackFactorization(Factorization):
@@ -336,11 +359,11 @@ class UmfpackFactorization(Factorization):
         self._lu = spla.factorized(A.tocsc())
         self._luT = None
 
-    def solve(self, b):
+    def solve(self, b, rtol=None):
         self.n_solves += 1
         return self._lu(np.asarray(b, float))
 
-    def solve_transpose(self, b):
+    def solve_transpose(self, b, rtol=None):
         self.n_solves += 1
         if self._luT is None:
             self._luT = spla.factorized(self.matrix.T.tocsc())
@@ -373,17 +396,18 @@ def default_method() -> str:
 
 
 def factorize(A: sp.spmatrix, method: str | None = None, symmetric: bool = False,
-              precision: str = "double") -> Factorization:
+              precision: str = "double", symmetric_part: bool = False) -> Factorization:
     """Factorise A; ``symmetric`` declares A = A^T (lets PARDISO use a symmetric indefinite factorisation);
-    ``precision="single"``: single-precision PARDISO factors with solves refined to double-precision accuracy
-    (:class:`PardisoFactorization`; the other backends factorise in double)."""
+    ``precision="single"``: single-precision PARDISO factors, ``symmetric_part``: PARDISO's LDL^T of
+    (A + A^T) / 2 for a nearly symmetric A, both with solves refined to double-precision accuracy
+    (:class:`PardisoFactorization`; the other backends factorise A exactly in double)."""
     method = method or default_method()
     if method not in BACKENDS:
         raise ValueError(f"unknown linear solver '{method}' (choose {', '.join(BACKENDS)})")
     if not available(method):
         method = "superlu"
     if method == "pardiso":
-        return PardisoFactorization(A, symmetric=symmetric, precision=precision)
+        return PardisoFactorization(A, symmetric=symmetric, precision=precision, symmetric_part=symmetric_part)
     return BACKENDS[method](sp.csr_matrix(A))
 
 
@@ -393,38 +417,66 @@ class _SlowKrylov(Exception):
 
 class LaggedKrylovSolver:
     """Solves with the current tangent K by GMRES, preconditioned with the factorisation ``fac`` of an earlier
-    tangent.  ``solve`` raises SolverError when GMRES misses ``rtol`` within ``max_iter`` iterations, or --
-    after ``max_iter // 4`` of them -- when its rate so far would not reach ``rtol`` in ``max_iter`` (the
-    tangent has moved too far from the factorised one: a refactorisation is cheaper)."""
+    tangent.  ``solve`` raises SolverError when GMRES misses its tolerance (``rtol``, or the looser one a call
+    asks for) within ``max_iter`` iterations, or -- after ``max_iter // 4`` of them -- when its rate so far
+    would not reach it in ``max_iter`` (the tangent has moved too far from the factorised one: a
+    refactorisation is cheaper), or when the true residual of its solution is more than ``accept`` times
+    that tolerance.  The preconditioner is one substitution with the factors
+    (:meth:`Factorization.precondition`).  ``transpose``: solves with K^T (adjoints)."""
 
-    def __init__(self, K, fac: Factorization, rtol: float, max_iter: int):
-        self.K, self.fac, self.rtol, self.max_iter = K, fac, rtol, max_iter
+    def __init__(self, K, fac: Factorization, rtol: float, max_iter: int, transpose: bool = False,
+                 accept: float = 10.0):
+        self.K = K.T.tocsr() if transpose else K
+        self.fac, self.rtol, self.max_iter, self.transpose = fac, rtol, max_iter, transpose
+        self.accept = accept  # the true relative residual may be this many times GMRES's tolerance
         self.iterations = 0
+        self._target = rtol
 
     def _monitor(self, rel: float) -> None:
         self.iterations += 1
         k, check = self.iterations, max(self.max_iter // 4, 1)
-        if k == check and not rel <= 10.0 * self.rtol ** (k / self.max_iter):
+        if k == check and not rel <= 10.0 * self._target ** (k / self.max_iter):
             raise _SlowKrylov(rel)
 
-    def solve(self, b: np.ndarray) -> np.ndarray:
+    def solve(self, b: np.ndarray, rtol: float | None = None) -> np.ndarray:
         b = np.asarray(b, float)
         nb = float(np.linalg.norm(b))
         if nb == 0.0:
             return np.zeros_like(b)
-        M = spla.LinearOperator(self.K.shape, matvec=self.fac.solve, dtype=float)
+        target = self._target = self.rtol if rtol is None else max(self.rtol, rtol)
+        M = spla.LinearOperator(self.K.shape, matvec=lambda v: self.fac.precondition(v, self.transpose), dtype=float)
         self.iterations = 0
         try:
-            x, _ = spla.gmres(self.K, b, M=M, rtol=self.rtol, atol=0.0, restart=self.max_iter, maxiter=1,
-                              callback=self._monitor, callback_type="pr_norm")
+            with np.errstate(all="ignore"):  # a non-finite iterate is refused below
+                x, _ = spla.gmres(self.K, b, M=M, rtol=target, atol=0.0, restart=self.max_iter, maxiter=1,
+                                  callback=self._monitor, callback_type="pr_norm")
         except _SlowKrylov as slow:
             raise SolverError(f"GMRES with the lagged factorisation: relative residual {slow.args[0]:.1e} after "
                               f"{self.iterations} iterations") from None
         rel = float(np.linalg.norm(b - self.K @ x)) / nb
-        if not np.all(np.isfinite(x)) or rel > 10 * self.rtol:
+        if not np.all(np.isfinite(x)) or not rel <= self.accept * target:
             raise SolverError(f"GMRES with the lagged factorisation: relative residual {rel:.1e} after "
                               f"{self.iterations} iterations")
         return x
+
+
+def refine(A, apply, b: np.ndarray, x: np.ndarray, rtol: float, max_sweeps: int) -> tuple[np.ndarray, int, float]:
+    """Iterative refinement x += apply(b - A x), ``apply`` an approximate inverse of A, until the relative
+    residual of every column of b is at most ``rtol``, for at most ``max_sweeps`` sweeps, or until a sweep
+    gains less than a factor 2 (the approximation is too poor for A).  Returns (x, sweeps, relative residual)."""
+    nb = np.linalg.norm(b, axis=0)
+    nb = np.where(nb > 0, nb, 1.0)
+    previous = np.inf
+    sweeps = 0
+    while True:
+        r = b - A @ x
+        with np.errstate(over="ignore", invalid="ignore"):
+            rel = float(np.max(np.linalg.norm(r, axis=0) / nb))
+        if rel <= rtol or sweeps == max_sweeps or not rel <= 0.5 * previous:  # (NaN: a stall)
+            return x, sweeps, rel
+        previous = rel
+        x = x + apply(r)
+        sweeps += 1
 
 
 def solve_with_refinement(K: sp.spmatrix, fac: Factorization, b: np.ndarray, *, transpose: bool = False,
@@ -432,21 +484,13 @@ def solve_with_refinement(K: sp.spmatrix, fac: Factorization, b: np.ndarray, *, 
     """Solve K x = b (or K^T x = b) using ``fac``, a factorisation of a nearby matrix, as preconditioner.
 
     Used by the adjoint: Newton's last factorisation is of the tangent one step before convergence; a few
-    refinement sweeps x += fac^{-1}(b - K x) make the solve exact for the converged tangent K.  Returns the
-    solution and the number of sweeps; raises SolverError if it does not converge.
+    refinement sweeps (:func:`refine`) make the solve exact for the converged tangent K.  Returns the
+    solution and the number of sweeps; raises SolverError if it does not reach ``rtol`` (1e-10 at most).
     """
     Kop = K.T if transpose else K
-    apply = fac.solve_transpose if transpose else fac.solve
-    x = apply(b)
-    nb = np.linalg.norm(b)
-    if nb == 0:
-        return x, 0
-    for it in range(1, max_iter + 1):
-        r = b - Kop @ x
-        if np.linalg.norm(r) <= rtol * nb:
-            return x, it
-        x = x + apply(r)
-    r = b - Kop @ x
-    if np.linalg.norm(r) <= max(rtol, 1e-10) * nb:
-        return x, max_iter
-    raise SolverError(f"iterative refinement did not converge (relative residual {np.linalg.norm(r) / nb:.2e})")
+    b = np.asarray(b, float)
+    x, sweeps, rel = refine(Kop, lambda v: fac.precondition(v, transpose), b, fac.precondition(b, transpose),
+                            rtol, max_iter)
+    if rel <= max(rtol, 1e-10):
+        return x, sweeps
+    raise SolverError(f"iterative refinement did not converge (relative residual {rel:.2e})")

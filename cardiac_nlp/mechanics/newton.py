@@ -76,6 +76,9 @@ PREDICTOR_MAX_THETA = 10.0
 PREDICTORS = ("tangent", "secant", "none")
 #: smallest symmetric problem (free dofs) that Newton factorises in single precision by default
 SINGLE_PRECISION_MIN_DOFS = 20_000
+NONSYMMETRIC_FACTORIZATIONS = ("lu", "symmetric-part", "auto")
+#: loosest relative residual of an inexact Newton step (``NewtonOptions.forcing``)
+FORCING_MAX = 1e-4
 
 
 @dataclass
@@ -109,6 +112,17 @@ class NewtonOptions:
     #: shear fit at N = 2 took 1.8x longer), and the LV's non-symmetric LU with pivot perturbation needs so many
     #: sweeps that single precision made its inflation slower
     factorization_precision: str = "auto"
+    #: non-symmetric tangents (follower pressure): "symmetric-part" factorises (K + K^T) / 2 by PARDISO's
+    #: LDL^T and refines each solve against K (:class:`~.linear_solver.PardisoFactorization`), "lu" the LU of
+    #: K; "auto": the symmetric part, falling back to the LU for the rest of the solve when the refinement
+    #: stalls (K too far from symmetric)
+    nonsymmetric_factorization: str = "auto"
+    #: inexact Newton (Dembo, Eisenstat and Steihaug 1982): the linear solves of iteration k stop at the
+    #: relative residual eta_k = min(FORCING_MAX, forcing ||R_k|| / ||R_0||).  eta_k = O(||R_k||) keeps the
+    #: quadratic convergence; what it saves are the refinement sweeps of single-precision solves and GMRES
+    #: iterations with a lagged factorisation (double-precision substitutions are exact anyway).  0: every
+    #: solve as exact as the factorisation allows
+    forcing: float = 1e-2
 
     def __post_init__(self):
         if self.merit not in MERITS:
@@ -116,6 +130,9 @@ class NewtonOptions:
         if self.factorization_precision not in PRECISIONS + ("auto",):
             raise InputError(f"unknown factorisation precision '{self.factorization_precision}'",
                              field="factorization_precision", fix=f"choose auto, {' or '.join(PRECISIONS)}")
+        if self.nonsymmetric_factorization not in NONSYMMETRIC_FACTORIZATIONS:
+            raise InputError(f"unknown non-symmetric factorisation '{self.nonsymmetric_factorization}'",
+                             field="nonsymmetric_factorization", fix=f"choose {', '.join(NONSYMMETRIC_FACTORIZATIONS)}")
 
 
 @dataclass
@@ -135,6 +152,9 @@ class NewtonResult:
     krylov_steps: int = 0
     #: wall seconds spent in each phase (``NEWTON_PHASES``); the rest of the solve is bookkeeping
     seconds: dict = field(default_factory=dict)
+    #: the :class:`FactorizationKind` the solve ended with (after any fallback): where the next solve of the
+    #: same problem starts
+    kind: FactorizationKind | None = None
 
     @property
     def tangent(self):
@@ -191,11 +211,12 @@ def _block_weights(problem: MechanicsProblem, dw: np.ndarray) -> np.ndarray:
 
 
 def newton_solve(problem: MechanicsProblem, w0: np.ndarray, inputs: Inputs | None = None,
-                 options: NewtonOptions | None = None, *, factorization: Factorization | None = None
-                 ) -> NewtonResult:
+                 options: NewtonOptions | None = None, *, factorization: Factorization | None = None,
+                 kind: FactorizationKind | None = None) -> NewtonResult:
     """Newton's method from ``w0`` at ``inputs`` (module docstring).  ``factorization``: of a nearby tangent
     (e.g. the last one of the previous continuation step), the preconditioner of the first GMRES solve when
-    ``options.reuse_factorization``."""
+    ``options.reuse_factorization``; ``kind``: the factorisation to start with (default: the options'; a
+    continuation passes on the ``kind`` of its last result, so that a fallback is not tried again)."""
     opt = options or NewtonOptions()
     inputs = inputs or problem.inputs
     free = problem.free
@@ -209,24 +230,24 @@ def newton_solve(problem: MechanicsProblem, w0: np.ndarray, inputs: Inputs | Non
     n_fact, n_krylov = 0, 0
     rn = float("inf")
     lin = None
-    precision = resolved_precision(problem, opt)
+    kind = kind or resolved_factorization(problem, opt)
 
     def result(converged: bool = False) -> NewtonResult:
         # failures clear ``lin`` first: their last evaluation is of no use to the caller
         return NewtonResult(w, converged, it, rn, history, fac, n_eval, damping, linearization=lin,
-                            factorizations=n_fact, krylov_steps=n_krylov, seconds=clock.seconds)
+                            factorizations=n_fact, krylov_steps=n_krylov, seconds=clock.seconds, kind=kind)
 
     target = problem.apply_dirichlet(w, inputs)
     jump = target - w
     if np.any(jump != 0):
         # first Newton step with the Dirichlet increment lifted into the interior (avoids inverted elements)
         it = 1
-        lifted = _lifted_step(problem, w, target, jump, inputs, opt, clock, precision)
+        lifted = _lifted_step(problem, w, target, jump, inputs, opt, clock, kind)
         n_eval += 1
         if lifted is None:
             w = target
             return result()
-        w, fac, n_fact, precision = lifted
+        w, fac, n_fact, kind = lifted
         damping.append(1.0)
     with clock("evaluation"):
         lin = problem.evaluate(w, inputs)
@@ -248,6 +269,7 @@ def newton_solve(problem: MechanicsProblem, w0: np.ndarray, inputs: Inputs | Non
     relaxed = 0  # iterations since a relaxed step left the best state (0: monotone so far)
     while rn > tol and it < opt.max_iter:
         it += 1
+        eta = min(FORCING_MAX, opt.forcing * rn / r0) if opt.forcing > 0 and r0 > 0 else None
         if watchdog > 0 and relaxed >= watchdog:
             # the relaxed step was not followed by progress within the watchdog's iterations: back to the best
             # state, monotone from here on
@@ -264,7 +286,7 @@ def newton_solve(problem: MechanicsProblem, w0: np.ndarray, inputs: Inputs | Non
             solver = LaggedKrylovSolver(K, lagged, opt.krylov_rtol, opt.krylov_max_iter)
             try:
                 with clock("linear_solve"):
-                    dw = -solver.solve(R)
+                    dw = -solver.solve(R, rtol=eta)
                 fac, step_solver = lagged, solver
                 n_krylov += 1
                 if solver.iterations > opt.krylov_max_iter // 2:
@@ -274,7 +296,7 @@ def newton_solve(problem: MechanicsProblem, w0: np.ndarray, inputs: Inputs | Non
                 dw, lag_allowed = None, False
         if dw is None:
             try:
-                fac, dw, precision, k = _factor_solve(problem, K, R, opt, clock, precision)
+                fac, dw, kind, k = _factor_solve(problem, K, R, opt, clock, kind, eta)
                 n_fact += k
                 step_solver = fac
                 dw = -dw
@@ -314,7 +336,7 @@ def newton_solve(problem: MechanicsProblem, w0: np.ndarray, inputs: Inputs | Non
                 den = _norm(wts * (dw_bar - dw)) * _norm(wts * dw)
                 num = _norm(wts * dw_prev) * _norm(wts * dw_bar) * lam_prev
                 lam0 = min(1.0, max(num / den if den > 0 else 1.0, 2 * lam_prev))
-            step = _line_search(problem, w, dw, R, rn, step_solver, inputs, opt, lam0, clock)
+            step = _line_search(problem, w, dw, R, rn, step_solver, inputs, opt, lam0, clock, eta)
             n_eval += step.evaluations
             if step.linearization is None:
                 lin = None
@@ -343,8 +365,9 @@ class _Step:
 
 
 def _line_search(problem: MechanicsProblem, w, dw, R, rn, fac, inputs, opt: NewtonOptions,
-                 lam0: float, clock: _Clock) -> _Step:
-    """Shorten the Newton step dw until the trial state is admissible and (with a line search) acceptable."""
+                 lam0: float, clock: _Clock, eta: float | None = None) -> _Step:
+    """Shorten the Newton step dw until the trial state is admissible and (with a line search) acceptable;
+    ``eta``: the relative residual of the simplified Newton corrections (that of the step)."""
     free = problem.free
     lam = min(1.0, lam0)
     weights = None
@@ -372,7 +395,7 @@ def _line_search(problem: MechanicsProblem, w, dw, R, rn, fac, inputs, opt: Newt
         # natural monotonicity: simplified Newton correction with the factorisation at hand
         try:
             with clock("linear_solve"):
-                dw_bar = -fac.solve(lin.residual)
+                dw_bar = -fac.solve(lin.residual, rtol=eta)
         except SolverError:
             dw_bar = None
         if dw_bar is None or not np.all(np.isfinite(dw_bar)):
@@ -393,8 +416,8 @@ def _line_search(problem: MechanicsProblem, w, dw, R, rn, fac, inputs, opt: Newt
 
 
 def _lifted_step(problem: MechanicsProblem, w, target, jump, inputs, opt: NewtonOptions, clock: _Clock,
-                 precision: str):
-    """(w + dw, factorisation, factorisations done, precision for the next ones) with dw_D = jump and
+                 kind: FactorizationKind):
+    """(w + dw, factorisation, factorisations done, kind of the next ones) with dw_D = jump and
     K_FF dw_F = -R_F - K_FD jump (None if the step inverts elements or the solve fails).  K_FF comes from the problem's fixed pattern, K_FD jump from the point
     tangents without assembling the constrained columns."""
     free = problem.free
@@ -406,40 +429,62 @@ def _lifted_step(problem: MechanicsProblem, w, target, jump, inputs, opt: Newton
     with clock("tangent"):
         K = lin.tangent()
     try:
-        fac, dwF, precision, n_fact = _factor_solve(problem, K, rhs, opt, clock, precision)
+        fac, dwF, kind, n_fact = _factor_solve(problem, K, rhs, opt, clock, kind,
+                                               FORCING_MAX if opt.forcing > 0 else None)
     except SolverError:
         return None
     out = target.copy()
     out[free] = w[free] + dwF
     if not np.all(np.isfinite(out)) or problem.min_jacobian(out) <= 0:
         return None
-    return out, fac, n_fact, precision
+    return out, fac, n_fact, kind
 
 
-def resolved_precision(problem: MechanicsProblem, opt: NewtonOptions) -> str:
-    """The factorisation precision Newton uses on ``problem`` ("auto" resolved)."""
+@dataclass(frozen=True)
+class FactorizationKind:
+    """How Newton factorises the tangent: PARDISO precision, and the symmetric part of a non-symmetric K."""
+    precision: str = "double"
+    symmetric_part: bool = False
+
+    def fallback(self) -> FactorizationKind | None:
+        """The next more exact kind (the LU before double precision), None for the exact one."""
+        if self.symmetric_part:
+            return FactorizationKind(self.precision, False)
+        if self.precision == "single":
+            return FactorizationKind("double", False)
+        return None
+
+
+def resolved_factorization(problem: MechanicsProblem, opt: NewtonOptions) -> FactorizationKind:
+    """The factorisation Newton starts with on ``problem`` (the "auto" options resolved)."""
     if opt.factorization_precision != "auto":
-        return opt.factorization_precision
-    return "single" if problem.symmetric_tangent and problem.n_free >= SINGLE_PRECISION_MIN_DOFS else "double"
+        precision = opt.factorization_precision
+    else:
+        big = problem.n_free >= SINGLE_PRECISION_MIN_DOFS
+        precision = "single" if problem.symmetric_tangent and big else "double"
+    return FactorizationKind(precision, not problem.symmetric_tangent and opt.nonsymmetric_factorization != "lu")
 
 
-def _factor_solve(problem: MechanicsProblem, K, rhs, opt: NewtonOptions, clock: _Clock, precision: str):
-    """(factorisation, K^{-1} rhs, precision for the next factorisations, factorisations done): a
-    single-precision factorisation whose refined solve stalls is replaced by a double-precision one, and
-    the rest of the solve stays in double."""
+def _factor_solve(problem: MechanicsProblem, K, rhs, opt: NewtonOptions, clock: _Clock, kind: FactorizationKind,
+                  rtol: float | None = None):
+    """(factorisation, K^{-1} rhs to the relative residual ``rtol``, kind of the next factorisations,
+    factorisations done): an inexact factorisation (single precision, symmetric part) whose refined solve
+    stalls is replaced by the next more exact one (:meth:`FactorizationKind.fallback`), which the rest of
+    the solve keeps."""
     done = 0
     while True:
-        with clock("factorization"):
-            fac = factorize(K, opt.linear_solver, symmetric=problem.symmetric_tangent, precision=precision)
-        done += 1
         try:
+            with clock("factorization"):
+                fac = factorize(K, opt.linear_solver, symmetric=problem.symmetric_tangent,
+                                precision=kind.precision, symmetric_part=kind.symmetric_part)
+            done += 1
             with clock("linear_solve"):
-                return fac, fac.solve(rhs), precision, done
+                return fac, fac.solve(rhs, rtol=rtol), kind, done
         except SolverError as exc:
-            if precision == "double":
+            kind = kind.fallback()
+            if kind is None:
                 raise
-            log.debug("%s: refactorising in double precision", exc)
-            precision = "double"
+            log.debug("%s: refactorising as %s", exc, kind)
 
 
 def _input_key(inputs: Mapping[str, np.ndarray]) -> str:
@@ -471,7 +516,7 @@ def tangent_predictor(problem: MechanicsProblem, w: np.ndarray, inputs: Inputs,
         return None
     rhs = lin.residual + lin.tangent_action(jump)[free] if moved else lin.residual
     try:
-        dw = factorization.solve(-rhs)
+        dw = factorization.solve(-rhs, rtol=FORCING_MAX)
     except SolverError:
         return None
     out = target.copy()
@@ -482,7 +527,7 @@ def tangent_predictor(problem: MechanicsProblem, w: np.ndarray, inputs: Inputs,
     if not check.admissible:
         return None
     try:
-        correction = factorization.solve(-check.residual)
+        correction = factorization.solve(-check.residual, rtol=FORCING_MAX)
     except SolverError:
         return None
     increment = out[free] - w[free]
@@ -511,6 +556,8 @@ class ContinuationSolver:
         self.cache: OrderedDict[str, np.ndarray] = OrderedDict()
         self.cache_size = cache_size
         self.last: NewtonResult | None = None
+        #: the factorisation kind of the next Newton solve (that of the last one, after any fallback)
+        self.kind: FactorizationKind | None = None
         self.stats = {"solves": 0, "newton_iterations": 0, "steps": 0, "halvings": 0, "cache_hits": 0,
                       "predictions": 0}
 
@@ -568,7 +615,8 @@ class ContinuationSolver:
         cached = self.lookup(goal)
         if cached is not None:
             self.stats["cache_hits"] += 1
-            res = newton_solve(pb, cached, goal, self.newton, factorization=self._held(w_start))
+            res = newton_solve(pb, cached, goal, self.newton, factorization=self._held(w_start), kind=self.kind)
+            self.kind = res.kind
             if res.converged:
                 self.last = res
                 pb.inputs = goal
@@ -588,7 +636,8 @@ class ContinuationSolver:
             s_try = s + step
             trial = {k: start[k] + s_try * (goal[k] - start[k]) for k in goal}
             guess = self._predict(w, s, s_try, trial, fac, previous) if self.predictor != "none" else w
-            res = newton_solve(pb, guess, trial, self.newton, factorization=fac)
+            res = newton_solve(pb, guess, trial, self.newton, factorization=fac, kind=self.kind)
+            self.kind = res.kind
             total_it += res.iterations
             self.stats["steps"] += 1
             if res.converged:

@@ -27,7 +27,12 @@ where the strain entries that were not measured (NaN) are left out.
   state (warm start); gradient by one adjoint solve with Newton's factorisation, K_FF^T lam = dJ/dw_F,
   dJ/dgamma = 2 lam K gamma - lam^T dR/dgamma; the Gauss-Newton matrix from the residual Jacobian
   dr/dgamma = -C K_FF^{-1} dR/dgamma built by one block back-substitution with the 52 rows of C = dr/dw
-  (52 adjoint solves with Newton's factorisation), 2 (dr/dgamma)^T (dr/dgamma) + 2 lam K.
+  (52 adjoint solves with Newton's factorisation), 2 (dr/dgamma)^T (dr/dgamma) + 2 lam K.  The block is
+  solved to the relative residual ``GAUSS_NEWTON_RTOL`` only: Newton's factorisation is of a tangent a few
+  GMRES steps before convergence, and the matrix of that nearby tangent is a good Hessian approximation
+  (measured on the medium ventricle, one optimiser step: residual 0.11-0.3, 1.6 % error in the adjoints),
+  while every refinement sweep of 52 right-hand sides costs a third of a factorisation.  The gradient
+  beside it is the exact adjoint one.
 * :func:`make_lv_problem` -- a coarse single-state synthetic problem (tests, full- vs reduced-space
   comparisons).
 """
@@ -41,7 +46,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ...errors import ConvergenceError, InputError
-from ...mechanics.adjoint import adjoint_solve
+from ...mechanics.adjoint import ADJOINT_RTOL, adjoint_solve
 from ...mechanics.newton import ContinuationSolver, NewtonOptions, NewtonResult
 from ...mechanics.problem import MechanicsProblem
 from ...nlp.controls import Controls
@@ -63,6 +68,8 @@ MAX_PRESSURE_INCREMENT = 0.5
 #: Paper II fibres: helix angle 40 degrees at the endocardium to -50 degrees at the epicardium (§3.2.3)
 PAPER2_FIBRE_ANGLES = (40.0, -50.0)
 REPRESENTATIONS = ("regional", "global")
+#: relative residual of the 52 block adjoint solves of the Gauss-Newton matrix
+GAUSS_NEWTON_RTOL = 0.5
 
 
 #: halvings of a failing homotopy step before the point counts as infeasible (thesis §3.3: "reduced
@@ -402,6 +409,7 @@ class ContractionMisfit(ReducedFunctional):
                       "forward_s": 0.0, "adjoint_s": 0.0, "gauss_newton_s": 0.0}
         self._results: OrderedDict[bytes, NewtonResult] = OrderedDict()
         self._dRdg: tuple[bytes, sp.csr_matrix] | None = None
+        self._gradient: tuple[bytes, np.ndarray] | None = None  # the last adjoint gradient, by its controls
         self.adjoint = None
 
     @property
@@ -450,31 +458,34 @@ class ContractionMisfit(ReducedFunctional):
         grad = gn = None
         if gauss_newton:
             started = time.perf_counter()
-            Jm = self.residual_jacobian(m, res)
-            r = p.residuals(res.w)
-            grad = 2.0 * (Jm.T @ r) + reg_grad
+            Jm = self.residual_jacobian(m, res, rtol=GAUSS_NEWTON_RTOL)
             gn = 2.0 * (Jm.T @ Jm)
             if p.lam > 0 and p.representation == "regional":
                 gn = gn + 2.0 * p.lam * p.K_reg.toarray()
             self.stats["gauss_newton_s"] += time.perf_counter() - started
-        elif gradient or self.eager_gradient:
-            started = time.perf_counter()
-            pb = p.mechanics
-            lam = adjoint_solve(pb, res, p.state_gradient(res.w)[pb.free])
-            self.stats["adjoint_solves"] += 1
-            vjp = pb.input_vjp(res.w, lam, ["gamma"], p.inputs(g_field))["gamma"]
-            grad = reg_grad - p.pull_back(vjp)
-            self.adjoint = lam
-            self.stats["adjoint_s"] += time.perf_counter() - started
+        if gradient or gauss_newton or self.eager_gradient:
+            key = np.asarray(m, float).tobytes()
+            if self._gradient is not None and self._gradient[0] == key:  # asked again with the GN matrix
+                grad = self._gradient[1]
+            else:
+                started = time.perf_counter()
+                pb = p.mechanics
+                lam = adjoint_solve(pb, res, p.state_gradient(res.w)[pb.free])
+                self.stats["adjoint_solves"] += 1
+                vjp = pb.input_vjp(res.w, lam, ["gamma"], p.inputs(g_field))["gamma"]
+                grad = reg_grad - p.pull_back(vjp)
+                self.adjoint = lam
+                self._gradient = (key, grad)
+                self.stats["adjoint_s"] += time.perf_counter() - started
         return Evaluation(parts["total"], grad, gn, report={"parts": parts})
 
-    def residual_jacobian(self, m, res: NewtonResult | None = None) -> np.ndarray:
+    def residual_jacobian(self, m, res: NewtonResult | None = None, rtol: float = ADJOINT_RTOL) -> np.ndarray:
         """dr/dm (n_residuals, n_controls): 52 adjoint solves K_FF^T Lam = C^T in one block back-substitution
-        with Newton's factorisation, then dr/dgamma = -Lam^T dR_F/dgamma."""
+        with Newton's factorisation (to the relative residual ``rtol``), then dr/dgamma = -Lam^T dR_F/dgamma."""
         p = self.problem
         res = res or self._forward(m)
         C = p.residual_state_jacobian(res.w)  # (n_r, n_free)
-        Lam = adjoint_solve(p.mechanics, res, np.ascontiguousarray(C.T))  # (n_free, n_r)
+        Lam = adjoint_solve(p.mechanics, res, np.ascontiguousarray(C.T), rtol=rtol)  # (n_free, n_r)
         self.stats["adjoint_solves"] += 1
         self.stats["block_adjoint_rhs"] += C.shape[0]
         Jg = -np.asarray((self._input_jacobian(m, res).T @ Lam).T)  # (n_r, n_vertices)
