@@ -2,13 +2,15 @@
 
 * :func:`newton_solve` -- Newton on the free dofs.  Every iteration is one evaluation of the residual with the
   point tangents, one assembly of K into the problem's fixed pattern and one solve of K dw = -R: by GMRES
-  preconditioned with the last numeric factorisation while that converges to a relative residual of 1e-13 in
-  at most 20 iterations (``reuse_factorization``; the factorisation may come from an earlier iteration or
-  from the previous continuation step), else by a new numeric factorisation (the symbolic analysis is
-  reused), which then becomes the preconditioner.  A GMRES solve whose rate after 5 iterations cannot reach
-  the tolerance is abandoned, and that Newton solve refactorises from then on (the shear cube from rest).
-  The steps are the exact Newton steps either way (same iterates to round-off); on the LV a factorisation
-  costs ~30 preconditioner applications.  A trial state is evaluated once and, when accepted, its point
+  preconditioned with the last numeric factorisation while that converges in at most 20 iterations
+  (``reuse_factorization``; the factorisation may come from an earlier iteration or from the previous
+  continuation step), else by a new numeric factorisation (the symbolic analysis is reused), which then
+  becomes the preconditioner.  A GMRES solve whose rate after 5 iterations cannot reach the tolerance is
+  abandoned, and that Newton solve refactorises from then on (the shear cube from rest).  The solves are
+  inexact Newton steps: relative residual eta_k = min(1e-4, 0.01 ||R_k|| / ||R_0||) (``forcing``), which keeps
+  the quadratic convergence (same iteration counts, states equal to 1e-15) and lets GMRES with an older
+  factorisation and the refinement of inexact factors (single precision; the symmetric part of the LV's
+  follower-pressure tangent, ``nonsymmetric_factorization``) stop early.  A trial state is evaluated once and, when accepted, its point
   tangents give the next K, so the line search costs nothing while full steps are taken.  Steps that invert
   elements (J <= 0 at a quadrature point) or produce NaN are shortened; the last factorisation is kept for
   reuse (the adjoint, the continuation predictor) and the tangent at the returned state is assembled on demand.
@@ -109,13 +111,15 @@ class NewtonOptions:
     #: LDL^T of the Dirichlet/spring problems: shear cube N = 12, 49,072 dofs, 19-24 % less time per Newton
     #: iteration, same iterates), double otherwise: on small problems the refinement sweeps of the many
     #: adjoint and Gauss-Newton solves per factorisation cost more than the factorisation saves (the reduced
-    #: shear fit at N = 2 took 1.8x longer), and the LV's non-symmetric LU with pivot perturbation needs so many
-    #: sweeps that single precision made its inflation slower
+    #: shear fit at N = 2 took 1.8x longer); the non-symmetric LV tangents use their symmetric part instead
+    #: (below: a single-precision LU of the medium LV was slower than the double one, 7.1 against 6.3 s)
     factorization_precision: str = "auto"
     #: non-symmetric tangents (follower pressure): "symmetric-part" factorises (K + K^T) / 2 by PARDISO's
-    #: LDL^T and refines each solve against K (:class:`~.linear_solver.PardisoFactorization`), "lu" the LU of
-    #: K; "auto": the symmetric part, falling back to the LU for the rest of the solve when the refinement
-    #: stalls (K too far from symmetric)
+    #: LDL^T and refines each solve against K (:class:`~.linear_solver.PardisoFactorization`; the medium LV,
+    #: 57,373 free dofs, ||K - K^T|| = 2.8e-4 ||K||: 2.3-3.1 s against 6.1-6.4 s for the LU, 36 M against 73 M
+    #: entries in the factors, three digits per sweep), "lu" the LU of K; "auto": the symmetric part, falling
+    #: back to the LU for the rest of the solve when the refinement stalls (K too far from symmetric: the Land
+    #: beam under its large follower pressure)
     nonsymmetric_factorization: str = "auto"
     #: inexact Newton (Dembo, Eisenstat and Steihaug 1982): the linear solves of iteration k stop at the
     #: relative residual eta_k = min(FORCING_MAX, forcing ||R_k|| / ||R_0||).  eta_k = O(||R_k||) keeps the
