@@ -121,6 +121,9 @@ def library() -> ctypes.CDLL:
         lib.SetIntermediateCallback.argtypes = [ctypes.c_void_p, _INTERMEDIATE]
         lib.IpoptSolve.restype = ctypes.c_int
         lib.IpoptSolve.argtypes = [ctypes.c_void_p] + [_c_double_p] * 6 + [ctypes.c_void_p]
+        lib.GetIpoptCurrentIterate.restype = _c_bool
+        lib.GetIpoptCurrentIterate.argtypes = [ctypes.c_void_p, _c_bool, _c_int, _c_double_p, _c_double_p,
+                                               _c_double_p, _c_int, _c_double_p, _c_double_p]
         _LIB = lib
     return _LIB
 
@@ -144,6 +147,7 @@ class IpoptCProblem:
         self.cl, self.cu = (np.ascontiguousarray(v, dtype=float).reshape(self.m) for v in (cl, cu))
         self.options: list[tuple[str, Any]] = []
         self._error: BaseException | None = None
+        self._handle = None  # IPOPT's problem while solve() runs
         jr, jc = (np.asarray(v, dtype=np.int32).ravel() for v in problem_obj.jacobianstructure()) \
             if self.m else (np.zeros(0, np.int32),) * 2
         if jr.shape != jc.shape:
@@ -158,6 +162,21 @@ class IpoptCProblem:
 
     def add_option(self, key: str, value) -> None:
         self.options.append((key, value))
+
+    def close(self) -> None:
+        """Nothing to free between solves (``cyipopt.Problem.close`` counterpart)."""
+
+    def get_current_iterate(self, scaled: bool = False) -> dict | None:
+        """The iterate during an ``intermediate`` callback, with cyipopt's keys (``x``, ``mult_x_L``,
+        ``mult_x_U``, ``g``, ``mult_g``); None if IPOPT cannot give it."""
+        if self._handle is None:
+            raise RuntimeError("get_current_iterate can only be called during solve, e.g. in intermediate")
+        out = {"x": np.zeros(self.n), "mult_x_L": np.zeros(self.n), "mult_x_U": np.zeros(self.n),
+               "g": np.zeros(self.m), "mult_g": np.zeros(self.m)}
+        ok = library().GetIpoptCurrentIterate(self._handle, bool(scaled), self.n, _ptr(out["x"]),
+                                              _ptr(out["mult_x_L"]), _ptr(out["mult_x_U"]), self.m,
+                                              _ptr(out["g"]), _ptr(out["mult_g"]))
+        return out if ok else None
 
     # -- callbacks: views of IPOPT's buffers, one vectorised copy each ------------------------------------
     def _guard(self, fn):
@@ -263,9 +282,11 @@ class IpoptCProblem:
             mult_g = _start(lagrange, self.m)
             mult_l, mult_u = _start(zl, self.n), _start(zu, self.n)
             self._error = None
+            self._handle = handle
             status = lib.IpoptSolve(handle, _ptr(x), _ptr(g), _ptr(obj), _ptr(mult_g), _ptr(mult_l),
                                     _ptr(mult_u), None)
         finally:
+            self._handle = None
             lib.FreeIpoptProblem(handle)
         if self._error is not None:
             error, self._error = self._error, None

@@ -1,4 +1,9 @@
-"""The reduced-space drivers: IPOPT through cyipopt with our own callbacks, and SciPy's SLSQP.
+"""The reduced-space drivers: IPOPT with our own callbacks, and SciPy's SLSQP.
+
+IPOPT is called through its C interface (:class:`~cardiac_nlp.nlp.ipopt_capi.IpoptCProblem`, the same
+library and callback protocol as ``cyipopt.Problem``), which copies a dense Gauss-Newton matrix (3.56 M
+entries for one gamma per vertex of the medium ventricle) into IPOPT's buffer in one vectorised copy instead
+of element by element (1.4 s per Hessian through cyipopt).
 
 Both minimise f(x) = J(m(x)) for any :class:`~cardiac_nlp.nlp.reduced.ReducedFunctional` -- eight shear
 parameters or a field of 10^4 vertex values -- over the optimiser's variables x of a
@@ -65,6 +70,7 @@ import scipy.sparse as sp
 
 from ..errors import ConvergenceError, InputError
 from .controls import Scaling, as_scaling
+from .ipopt_capi import IpoptCProblem
 from .reduced import ReducedFunctional
 from .result import FitResult
 
@@ -311,13 +317,11 @@ def minimize_ipopt(rf: ReducedFunctional, m0, *, hessian: str = "limited-memory"
 
 
 def _solve_ipopt(rf, obj, x0, lo, hi, hessian, pattern, options, started, stats0) -> FitResult:
-    import cyipopt
-
     sc = obj.scaling
     f0 = obj.f(x0)  # the start must be solvable: a ConvergenceError here propagates
     cb = _IpoptCallbacks(obj, hessian, pattern)
-    problem = cyipopt.Problem(n=rf.n_controls, m=0, problem_obj=cb, lb=np.where(np.isfinite(lo), lo, -1e20),
-                              ub=np.where(np.isfinite(hi), hi, 1e20), cl=np.zeros(0), cu=np.zeros(0))
+    problem = IpoptCProblem(n=rf.n_controls, m=0, problem_obj=cb, lb=np.where(np.isfinite(lo), lo, -1e20),
+                            ub=np.where(np.isfinite(hi), hi, 1e20), cl=np.zeros(0), cu=np.zeros(0))
     cb.problem = problem
     opts = dict(IPOPT_DEFAULTS)
     opts["obj_scaling_factor"] = 1.0 / f0 if f0 > ZERO_OBJECTIVE else 1.0
