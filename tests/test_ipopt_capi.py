@@ -110,3 +110,33 @@ def test_intermediate_false_is_a_user_stop():
 
     x, info = _solve(IpoptCProblem, Stopper())
     assert info["status"] == 5
+
+
+def test_current_iterate_in_the_intermediate_callback_matches_cyipopt():
+    class Recording(Toy):
+        def __init__(self):
+            super().__init__()
+            self.problem, self.iterates = None, []
+
+        def intermediate(self, alg_mod, iter_count, *rest):
+            it = self.problem.get_current_iterate(scaled=False)
+            self.iterates.append((it["x"].copy(), it["g"].copy(), it["mult_g"].copy()))
+
+    runs = {}
+    for cls in (IpoptCProblem, cyipopt.Problem):
+        obj = Recording()
+        p = cls(n=3, m=2, problem_obj=obj, lb=-10 * np.ones(3), ub=10 * np.ones(3), cl=[1.0, 0.5], cu=[1.0, 0.5])
+        obj.problem = p
+        for k, v in {"print_level": 0, "sb": "yes", "tol": 1e-10}.items():
+            p.add_option(k, v)
+        p.solve(np.zeros(3))
+        runs[cls] = obj.iterates
+    ours, theirs = runs[IpoptCProblem], runs[cyipopt.Problem]
+    assert len(ours) == len(theirs) > 2
+    for a, b in zip(ours, theirs):
+        for u, v in zip(a, b):
+            np.testing.assert_allclose(u, v, atol=1e-12)
+    np.testing.assert_allclose(ours[-1][0], [0.5, 0.0, 0.5], atol=1e-8)
+    with pytest.raises(RuntimeError, match="during solve"):
+        IpoptCProblem(n=3, m=2, problem_obj=Toy(), lb=-np.ones(3), ub=np.ones(3), cl=[1.0, 0.5],
+                      cu=[1.0, 0.5]).get_current_iterate()
