@@ -37,12 +37,12 @@ log = logging.getLogger(__name__)
 HESSIANS = ("gauss-newton", "limited-memory")
 #: IPOPT options of the gamma fits (thesis §3.3: stop when the misfit changes by less than 1e-6)
 #: IPOPT options of the gamma fits.  Each point starts from the previous point's gamma, much of which sits at
-#: its zero bound: the default bound push (0.01) would move all of it off the bound and the initial barrier
-#: parameter would keep it in the interior.  With bound_push = bound_frac = 1e-6 and mu_init = 1e-4 the start
-#: stays the previous optimum (medium ventricle, noisy point 5: the misfit fell monotonically, 1.4e-2 after
-#: three iterations, where the defaults first raised it from 4.4e-2 to 7.8e-2 with three times longer homotopies)
+#: its zero bound: the default bound push (0.01) moves all of it off the bound.  With bound_push = bound_frac
+#: = 1e-6 the start stays the previous optimum (medium ventricle, noisy point 5 from the true gamma of point 4:
+#: the misfit fell monotonically, 1.4e-2 after three iterations, where the defaults first raised it from 4.4e-2
+#: to 7.8e-2 through homotopies three times as long)
 GAMMA_IPOPT_OPTIONS = {"tol": 1e-7, "acceptable_tol": 1e-4, "acceptable_obj_change_tol": 1e-6, "acceptable_iter": 2,
-                       "max_iter": 200, "bound_push": 1e-6, "bound_frac": 1e-6, "mu_init": 1e-4}
+                       "max_iter": 200, "bound_push": 1e-6, "bound_frac": 1e-6}
 
 
 @dataclass
