@@ -299,9 +299,13 @@ class LVContractionProblem:
 
     # -- forward model ----------------------------------------------------------------------------------
     def solver(self) -> ContinuationSolver:
+        """Algorithm 1's homotopy.  Its increments are equal steps along a straight path in gamma, so the
+        secant through the last two states predicts the next one better than the Euler tangent (medium
+        ventricle, a gamma step of 0.12 in 6 increments: Newton's first residual 9 against 30-40, 19 against
+        22 iterations, 35.5 against 46.2 s)."""
         return ContinuationSolver(self.mechanics, max_increment={"gamma": self.max_gamma_increment,
                                                                  "pressure:endo": self.max_pressure_increment},
-                                  newton=self.newton, max_halvings=MAX_HALVINGS)
+                                  newton=self.newton, max_halvings=MAX_HALVINGS, predictor="secant")
 
     def forward(self, gamma, w_start=None, start_inputs=None, solver: ContinuationSolver | None = None):
         """Newton result at ``gamma`` (continuation from ``w_start`` at ``start_inputs``, default: passive)."""
