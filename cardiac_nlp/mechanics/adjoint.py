@@ -19,8 +19,8 @@ import logging
 import numpy as np
 
 from ..errors import SolverError
-from .linear_solver import LaggedKrylovSolver, factorize, solve_with_refinement
-from .newton import NewtonResult
+from .linear_solver import LaggedKrylovSolver, solve_with_refinement
+from .newton import FactorizationKind, NewtonResult, factorize_and_solve
 from .problem import MechanicsProblem
 
 log = logging.getLogger(__name__)
@@ -52,17 +52,12 @@ def _solve_at_state(problem: MechanicsProblem, result: NewtonResult, rhs_free: n
             return solve_with_refinement(K, fac, rhs_free, transpose=transpose, rtol=rtol)[0]
         except SolverError:
             pass
-    fac = None
-    kind = getattr(result, "kind", None)
-    if not problem.symmetric_tangent and (kind is None or kind.symmetric_part):  # (unless Newton fell back)
-        try:
-            fac = factorize(K, symmetric_part=True)
-            x = fac.solve_transpose(rhs_free, rtol=rtol) if transpose else fac.solve(rhs_free, rtol=rtol)
-        except SolverError:
-            fac = None
-    if fac is None:
-        fac = factorize(K, symmetric=problem.symmetric_tangent)
-        x = fac.solve_transpose(rhs_free) if transpose else fac.solve(rhs_free)
+    # a new factorisation of K(w*) in double precision: the symmetric part of a non-symmetric K unless Newton
+    # fell back from it, with the same fallback to the exact one
+    newton_kind = getattr(result, "kind", None)
+    symmetric_part = not problem.symmetric_tangent and (newton_kind is None or newton_kind.symmetric_part)
+    fac, x, _, _ = factorize_and_solve(K, rhs_free, FactorizationKind("double", symmetric_part),
+                                       symmetric=problem.symmetric_tangent, rtol=rtol, transpose=transpose)
     result.factorization = fac
     return x
 

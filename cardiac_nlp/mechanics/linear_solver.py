@@ -426,7 +426,7 @@ class LaggedKrylovSolver:
 
     def __init__(self, K, fac: Factorization, rtol: float, max_iter: int, transpose: bool = False,
                  accept: float = 10.0):
-        self.K = K.T.tocsr() if transpose else K
+        self.K = K.T if transpose else K  # (a view: no copy of the matrix per solve)
         self.fac, self.rtol, self.max_iter, self.transpose = fac, rtol, max_iter, transpose
         self.accept = accept  # the true relative residual may be this many times GMRES's tolerance
         self.iterations = 0

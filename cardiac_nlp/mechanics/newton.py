@@ -58,7 +58,7 @@ import logging
 import math
 import time
 from collections import OrderedDict
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass, field
 from typing import Mapping
 
@@ -471,19 +471,28 @@ def resolved_factorization(problem: MechanicsProblem, opt: NewtonOptions) -> Fac
 
 def _factor_solve(problem: MechanicsProblem, K, rhs, opt: NewtonOptions, clock: _Clock, kind: FactorizationKind,
                   rtol: float | None = None):
-    """(factorisation, K^{-1} rhs to the relative residual ``rtol``, kind of the next factorisations,
-    factorisations done): an inexact factorisation (single precision, symmetric part) whose refined solve
-    stalls is replaced by the next more exact one (:meth:`FactorizationKind.fallback`), which the rest of
-    the solve keeps."""
+    """:func:`factorize_and_solve` with Newton's linear solver and phase clock."""
+    return factorize_and_solve(K, rhs, kind, symmetric=problem.symmetric_tangent, method=opt.linear_solver,
+                               rtol=rtol, clock=clock)
+
+
+def factorize_and_solve(K, rhs, kind: FactorizationKind, *, symmetric: bool, method: str | None = None,
+                        rtol: float | None = None, transpose: bool = False, clock: _Clock | None = None):
+    """(factorisation, K^{-1} rhs (K^{-T} rhs with ``transpose``) to the relative residual ``rtol``, kind of
+    the next factorisations, factorisations done): an inexact factorisation (single precision, symmetric
+    part) whose refined solve stalls is replaced by the next more exact one
+    (:meth:`FactorizationKind.fallback`), which the caller then keeps."""
+    timed = clock or (lambda phase: nullcontext())
     done = 0
     while True:
         try:
-            with clock("factorization"):
-                fac = factorize(K, opt.linear_solver, symmetric=problem.symmetric_tangent,
-                                precision=kind.precision, symmetric_part=kind.symmetric_part)
+            with timed("factorization"):
+                fac = factorize(K, method, symmetric=symmetric, precision=kind.precision,
+                                symmetric_part=kind.symmetric_part)
             done += 1
-            with clock("linear_solve"):
-                return fac, fac.solve(rhs, rtol=rtol), kind, done
+            with timed("linear_solve"):
+                x = fac.solve_transpose(rhs, rtol=rtol) if transpose else fac.solve(rhs, rtol=rtol)
+            return fac, x, kind, done
         except SolverError as exc:
             kind = kind.fallback()
             if kind is None:
