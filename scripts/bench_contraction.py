@@ -146,19 +146,26 @@ def main(argv=None) -> int:
           flush=True)
 
     t = time.perf_counter()
-    ev = rf.compute(gamma_new, gradient=True, gauss_newton=False)
+    rf.evaluate(gamma_new, gradient=True, gauss_newton=False)
     grad_s = time.perf_counter() - t
     out.update(gradient_s=grad_s, gradient_over_forward=grad_s / fwd, gradient_load=os.getloadavg())
     print(f"adjoint gradient: {grad_s:.2f} s; gradient / forward = {grad_s / fwd:.3f} "
           f"(thesis 13.5 / 8.4 = 1.6 on 8 cores; target <= 0.25) ({load()})", flush=True)
 
     t = time.perf_counter()
-    ev_gn = rf.compute(gamma_new, gradient=True, gauss_newton=True)
+    ev_gn = rf.evaluate(gamma_new, gradient=True, gauss_newton=True)  # the gradient from the cache
     gn_s = time.perf_counter() - t
     out.update(gauss_newton_s=gn_s, gauss_newton_over_forward=gn_s / fwd, n_residuals=problem.n_residuals)
-    rel = float(np.abs(ev_gn.gradient - ev.gradient).max() / np.abs(ev.gradient).max())
-    print(f"Gauss-Newton matrix ({problem.n_residuals} back-substitutions in one block): {gn_s:.2f} s = "
-          f"{gn_s / fwd:.3f} forward solves; J^T r vs adjoint gradient: {rel:.1e} ({load()})", flush=True)
+    # (not timed) the matrix from the block solved exactly: what solving it to GAUSS_NEWTON_RTOL costs in accuracy
+    J = rf.residual_jacobian(gamma_new)
+    exact = 2.0 * (J.T @ J)
+    if problem.lam > 0 and problem.representation == "regional":
+        exact = exact + 2.0 * problem.lam * problem.K_reg.toarray()
+    rel = float(np.abs(np.asarray(ev_gn.gauss_newton) - exact).max() / np.abs(exact).max())
+    out.update(gauss_newton_rel_error=rel)
+    print(f"Gauss-Newton matrix ({problem.n_residuals} back-substitutions in one block, relative residual "
+          f"<= {lv.GAUSS_NEWTON_RTOL}): {gn_s:.2f} s = {gn_s / fwd:.3f} forward solves; max error against the "
+          f"exactly solved block {rel:.1e} of its largest entry ({load()})", flush=True)
 
     # finite differences: n forward solves of h = 1e-6 perturbations from the converged state
     times = []

@@ -413,7 +413,6 @@ class ContractionMisfit(ReducedFunctional):
                       "forward_s": 0.0, "adjoint_s": 0.0, "gauss_newton_s": 0.0}
         self._results: OrderedDict[bytes, NewtonResult] = OrderedDict()
         self._dRdg: tuple[bytes, sp.csr_matrix] | None = None
-        self._gradient: tuple[bytes, np.ndarray] | None = None  # the last adjoint gradient, by its controls
         self.adjoint = None
 
     @property
@@ -468,9 +467,9 @@ class ContractionMisfit(ReducedFunctional):
                 gn = gn + 2.0 * p.lam * p.K_reg.toarray()
             self.stats["gauss_newton_s"] += time.perf_counter() - started
         if gradient or gauss_newton or self.eager_gradient:
-            key = np.asarray(m, float).tobytes()
-            if self._gradient is not None and self._gradient[0] == key:  # asked again with the GN matrix
-                grad = self._gradient[1]
+            cached = self._cache.get(np.asarray(m, float).reshape(-1).tobytes())
+            if cached is not None and cached.gradient is not None:  # asked again, now with the GN matrix
+                grad = cached.gradient
             else:
                 started = time.perf_counter()
                 pb = p.mechanics
@@ -479,7 +478,6 @@ class ContractionMisfit(ReducedFunctional):
                 vjp = pb.input_vjp(res.w, lam, ["gamma"], p.inputs(g_field))["gamma"]
                 grad = reg_grad - p.pull_back(vjp)
                 self.adjoint = lam
-                self._gradient = (key, grad)
                 self.stats["adjoint_s"] += time.perf_counter() - started
         return Evaluation(parts["total"], grad, gn, report={"parts": parts})
 
