@@ -81,3 +81,22 @@ def test_adjoint_by_gmres_with_an_older_factorisation(lv_state):
     lam = adjoint_solve(pb, stale, rhs)
     assert stale.factorization is older  # solved by GMRES with it, not by a new factorisation
     assert _rel(K.T, lam, rhs) <= 1e-10
+
+
+def test_loose_intermediate_increments_reach_the_same_end_state(lv_state):
+    """Algorithm 1's homotopy with one Newton correction per intermediate increment: fewer iterations, the same
+    converged end of the path."""
+    p, pb, _ = lv_state
+    target = {"pressure:endo": np.array([1.0]), "gamma": np.full(p.n_vertices, 0.1)}
+    start = p.inputs(np.zeros(p.n_vertices))
+    runs = {}
+    for rtol in (None, lv.INTERMEDIATE_RTOL):
+        cs = ContinuationSolver(pb, max_increment={"gamma": 0.02, "pressure:endo": 0.5}, predictor="secant",
+                                newton=NewtonOptions(atol=1e-9, max_iter=15), intermediate_rtol=rtol)
+        runs[rtol] = (cs.solve(target, p.w_passive, start), cs.stats)
+    (tight, st_tight), (loose, st_loose) = runs[None], runs[lv.INTERMEDIATE_RTOL]
+    assert tight.converged and loose.converged
+    assert st_loose["steps"] == st_tight["steps"] == 5
+    assert st_loose["newton_iterations"] < st_tight["newton_iterations"]
+    assert tight.residual_norm <= 1e-9 and loose.residual_norm <= 1e-9
+    assert np.linalg.norm(loose.w - tight.w) <= 1e-9 * np.linalg.norm(tight.w)

@@ -49,7 +49,12 @@ halving only steps that invert elements.
 Predictor (``ContinuationSolver(predictor=...)``).  ``"tangent"`` (default): the Euler predictor
 w + dw_pred, K dw_pred = -(R(w; new loads) + K_FD Delta w_D), solved with the factorisation of the last Newton
 iteration (one solve, no new factorisation), which also lifts new Dirichlet values into the interior;
-``"secant"``: linear extrapolation through the last two converged states; ``"none"``: the last state.
+``"secant"``: linear extrapolation through the last two converged states (the first increment of a path takes
+the tangent when a factorisation is at hand); ``"none"``: the last state.
+
+``ContinuationSolver(intermediate_rtol=...)`` stops the increments before the last one at that fraction of their
+initial residual: only the end of the path is returned, and a state that is one Newton correction from the
+path is as good a start for the next increment as a converged one.
 """
 from __future__ import annotations
 
@@ -59,7 +64,7 @@ import math
 import time
 from collections import OrderedDict
 from contextlib import contextmanager, nullcontext
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Mapping
 
 import numpy as np
@@ -557,7 +562,7 @@ class ContinuationSolver:
 
     def __init__(self, problem: MechanicsProblem, *, max_increment: Mapping[str, float] | None = None,
                  newton: NewtonOptions | None = None, max_halvings: int = 8, cache_size: int = 64,
-                 predictor: str = "tangent"):
+                 predictor: str = "tangent", intermediate_rtol: float | None = None):
         if predictor not in PREDICTORS:
             raise InputError(f"unknown continuation predictor '{predictor}'", field="predictor",
                              fix=f"choose one of {', '.join(PREDICTORS)}")
@@ -566,6 +571,10 @@ class ContinuationSolver:
         self.newton = newton or NewtonOptions()
         self.max_halvings = max_halvings
         self.predictor = predictor
+        #: relative tolerance (to the step's initial residual) of the increments before the last one; None: as
+        #: tight as the last.  Only the end of the path is returned, so the states along it only need to stay in
+        #: Newton's basin of the next increment
+        self.intermediate_rtol = intermediate_rtol
         self.cache: OrderedDict[str, np.ndarray] = OrderedDict()
         self.cache_size = cache_size
         self.last: NewtonResult | None = None
@@ -590,6 +599,9 @@ class ContinuationSolver:
     def lookup(self, inputs) -> np.ndarray | None:
         return self.cache.get(_input_key(inputs))
 
+    def _intermediate_options(self) -> NewtonOptions:
+        return replace(self.newton, rtol=max(self.newton.rtol, float(self.intermediate_rtol)))
+
     def n_increments(self, start: Inputs, target: Inputs) -> int:
         M = 1
         for k, cap in self.max_increment.items():
@@ -599,7 +611,10 @@ class ContinuationSolver:
 
     def _predict(self, w, s, s_try, trial, fac, previous) -> np.ndarray:
         """Initial Newton guess at load fraction ``s_try`` from the equilibrium ``w`` at ``s``."""
-        if self.predictor == "tangent" and fac is not None:
+        # the secant needs two states on the path: its first increment takes the tangent when a factorisation is
+        # at hand
+        first_secant = self.predictor == "secant" and previous is None
+        if (self.predictor == "tangent" or first_secant) and fac is not None:
             w_pred = tangent_predictor(self.problem, w, trial, fac)
             if w_pred is not None:
                 self.stats["predictions"] += 1
@@ -649,7 +664,9 @@ class ContinuationSolver:
             s_try = s + step
             trial = {k: start[k] + s_try * (goal[k] - start[k]) for k in goal}
             guess = self._predict(w, s, s_try, trial, fac, previous) if self.predictor != "none" else w
-            res = newton_solve(pb, guess, trial, self.newton, factorization=fac, kind=self.kind)
+            last_step = s_try >= 1.0 - 1e-14
+            opts = self.newton if last_step or self.intermediate_rtol is None else self._intermediate_options()
+            res = newton_solve(pb, guess, trial, opts, factorization=fac, kind=self.kind)
             self.kind = res.kind
             total_it += res.iterations
             self.stats["steps"] += 1

@@ -65,6 +65,11 @@ GAMMA_MAX = 0.9
 MAX_GAMMA_INCREMENT = 0.02
 #: largest pressure step of the homotopy between measurement points (kPa)
 MAX_PRESSURE_INCREMENT = 0.5
+#: tolerance of the homotopy's intermediate increments, relative to their first residual.  Medium ventricle, a
+#: gamma step of 0.12 in 6 increments from a converged state: 19 Newton iterations and 38.4 s converging every
+#: increment, 9 and 19.3 s with one correction per intermediate increment; the end state is the same
+#: (converged to the same tolerance)
+INTERMEDIATE_RTOL = 1e-2
 #: Paper II fibres: helix angle 40 degrees at the endocardium to -50 degrees at the epicardium (§3.2.3)
 PAPER2_FIBRE_ANGLES = (40.0, -50.0)
 REPRESENTATIONS = ("regional", "global")
@@ -302,10 +307,12 @@ class LVContractionProblem:
         """Algorithm 1's homotopy.  Its increments are equal steps along a straight path in gamma, so the
         secant through the last two states predicts the next one better than the Euler tangent (medium
         ventricle, a gamma step of 0.12 in 6 increments: Newton's first residual 9 against 30-40, 19 against
-        22 iterations, 35.5 against 46.2 s)."""
+        22 iterations, 35.5 against 46.2 s).  The increments before the last stop at
+        ``INTERMEDIATE_RTOL`` of their first residual, which is one Newton correction each."""
         return ContinuationSolver(self.mechanics, max_increment={"gamma": self.max_gamma_increment,
                                                                  "pressure:endo": self.max_pressure_increment},
-                                  newton=self.newton, max_halvings=MAX_HALVINGS, predictor="secant")
+                                  newton=self.newton, max_halvings=MAX_HALVINGS, predictor="secant",
+                                  intermediate_rtol=INTERMEDIATE_RTOL)
 
     def forward(self, gamma, w_start=None, start_inputs=None, solver: ContinuationSolver | None = None):
         """Newton result at ``gamma`` (continuation from ``w_start`` at ``start_inputs``, default: passive)."""
@@ -436,7 +443,7 @@ class ContractionMisfit(ReducedFunctional):
             self.stats["forward_s"] += time.perf_counter() - started
         self.stats["newton_iterations"] += res.iterations
         self.stats["forward_solves"] += 1
-        self.w, self.start = res.w.copy(), dict(p.mechanics.inputs)
+        self.w, self.start = res.w, dict(p.mechanics.inputs)
         self._results[key] = res
         while len(self._results) > self.results_kept:
             self._results.popitem(last=False)
