@@ -32,7 +32,7 @@ from ...nlp.controls import Controls
 from ...nlp.minimize import minimize
 from ...nlp.reduced import Evaluation, ReducedFunctional
 from ...nlp.result import FitResult
-from .contraction import MAX_HALVINGS, MAX_PRESSURE_INCREMENT, ContractionModel, newton_options
+from .contraction import INTERMEDIATE_RTOL, MAX_HALVINGS, MAX_PRESSURE_INCREMENT, ContractionModel, newton_options
 
 #: the estimated parameters (the exponents b, b_f stay fixed, thesis §3.2.7)
 PASSIVE_PARAMETERS = ("a", "a_f")
@@ -78,7 +78,8 @@ class AtrialSystoleMisfit(ReducedFunctional):
         self.parameters = tuple(parameters)
         pb = model.mechanics
         self.solver = ContinuationSolver(pb, max_increment={"pressure:endo": max_pressure_increment},
-                                         newton=newton_options(), max_halvings=MAX_HALVINGS)
+                                         newton=newton_options(), max_halvings=MAX_HALVINGS,
+                                         intermediate_rtol=INTERMEDIATE_RTOL)
         self._states: list[tuple[np.ndarray, dict] | None] = [None] * pressures.size
         self.stats = {"newton_iterations": 0, "sensitivity_solves": 0, "forward_solves": 0, "forward_s": 0.0}
 
