@@ -7,6 +7,7 @@ Default tests run on a 62-vertex human-sized ellipsoid (resolution 4,8,1) and th
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -117,7 +118,9 @@ def test_gamma_gradient_taylor_and_gauss_newton_jacobian(coarse_state):
     assert np.abs(ev.gradient - adj).max() <= 1e-10 * np.abs(adj).max()  # the adjoint gradient beside GN
     J = rf.residual_jacobian(g0)
     h = 1e-6
-    fd = (p.residuals(rf.state(g0 + h * d)) - p.residuals(rf.state(g0 - h * d))) / (2 * h)
+    # central differences at h = 1e-6 need states converged far below the fits' Newton tolerance
+    tight = lv.ContractionMisfit(dataclasses.replace(p, newton=lv.newton_options(atol=1e-9)))
+    fd = (p.residuals(tight.state(g0 + h * d)) - p.residuals(tight.state(g0 - h * d))) / (2 * h)
     assert np.abs(J @ d - fd).max() <= 1e-6 * np.abs(fd).max()
     r = p.residuals(rf.state(g0))
     assert np.abs(2 * J.T @ r + p.pull_back(2 * p.lam * (p.K_reg @ p.gamma_field(g0)))

@@ -82,9 +82,16 @@ GAUSS_NEWTON_RTOL = 0.5
 MAX_HALVINGS = 5
 
 
-def newton_options() -> NewtonOptions:
+#: Newton's absolute residual tolerance of the fits (mN).  Nodal forces of the ventricles are O(10) mN; on the
+#: medium ventricle, a gamma step of 0.03 stopped at 1e-5 instead of 1e-9 ends one iteration earlier (2 instead
+#: of 3, the residual then 1.9e-7), and the state moves by 1.5e-10 mm, the misfit by 6e-12 and its adjoint
+#: gradient by 8e-11 (relative)
+NEWTON_ATOL = 1e-5
+
+
+def newton_options(atol: float = NEWTON_ATOL) -> NewtonOptions:
     """Newton tolerances of the LV forward solves (residual in mN); 15 iterations per homotopy step."""
-    return NewtonOptions(atol=1e-9, rtol=1e-11, max_iter=15)
+    return NewtonOptions(atol=atol, rtol=1e-11, max_iter=15)
 
 
 def segment_average_operator(geom_or_mesh, segments: np.ndarray, segment_ids) -> sp.csr_matrix:

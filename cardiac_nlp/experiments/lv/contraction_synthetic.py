@@ -140,7 +140,7 @@ def simulate(model: ContractionModel, pressures: Sequence[float], gamma: np.ndar
 
     pb = model.mechanics
     cs = ContinuationSolver(pb, max_increment={"gamma": MAX_GAMMA_INCREMENT, "pressure:endo": MAX_PRESSURE_INCREMENT},
-                            newton=newton_options())
+                            newton=newton_options(atol=1e-9))  # the truth: converged to rounding
     w, start = pb.zero_state(), model.unloaded_inputs()
     states, volumes, strains = [], [], []
     seg_rows = np.asarray(model.segment_ids) - 1
