@@ -88,8 +88,10 @@ IPOPT_DEFAULTS: dict[str, Any] = {"tol": 1e-8, "acceptable_tol": 1e-6, "acceptab
 SLSQP_DEFAULTS: dict[str, Any] = {"maxiter": 200, "ftol": 1e-15}
 #: history entries carry the iterate's controls up to this many controls
 HISTORY_MAX_CONTROLS = 64
-#: a start misfit at or below this is a zero-residual minimum: the objective is not scaled by 1 / f(x0)
-ZERO_OBJECTIVE = 1e-20
+#: a start misfit at or below this is a zero-residual minimum: the objective is not scaled by 1 / f(x0).  A
+#: residual norm of 1e-8 is far below any measurement's precision, and far above the rounding of the forward
+#: solves (clean ventricle data at the true a, a_f: f = 1e-20 with Newton stopped at 1e-5 mN, 5e-28 at 1e-9)
+ZERO_OBJECTIVE = 1e-16
 #: largest n for which ``hessian="exact"`` assembles the Hessian from n Hessian-vector products
 HESSP_MAX_CONTROLS = 200
 
