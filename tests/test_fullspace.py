@@ -6,6 +6,7 @@ prolate-ellipsoid LV (38 vertices) for the contraction state.
 """
 from __future__ import annotations
 
+import dataclasses
 import os
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")  # the kernels' OpenMP threads oversubscribe 2 shared cores
@@ -311,7 +312,11 @@ def test_lv_full_space_model_reproduces_the_mechanics_residual(small_lv, formula
     from cardiac_nlp.experiments.lv import contraction_fullspace as lvf
     from cardiac_nlp.nlp.pyomo_bridge import PyomoNLP
 
-    nlp = lvf.build_full_space(small_lv, 0.03, formulation=formulation)
+    from cardiac_nlp.experiments.lv import contraction as lv
+
+    # the start is the forward solution, here converged to rounding (the fits stop Newton at 1e-5 mN)
+    tight = dataclasses.replace(small_lv, newton=lv.newton_options(atol=1e-9))
+    nlp = lvf.build_full_space(tight, 0.03, formulation=formulation)
     c = nlp.counts
     pb = small_lv.mechanics
     assert c["equilibrium"] == pb.n_free
