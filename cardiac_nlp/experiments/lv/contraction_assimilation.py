@@ -35,8 +35,9 @@ from .data import LVMeasurements
 log = logging.getLogger(__name__)
 
 HESSIANS = ("gauss-newton", "limited-memory")
-#: IPOPT options of the gamma fits (thesis §3.3: stop when the misfit changes by less than 1e-6).  Each point starts from the previous point's gamma, much of which sits at
-#: its zero bound: the default bound push (0.01) moves all of it off the bound.  With bound_push = bound_frac
+#: IPOPT options of the gamma fits (thesis §3.3: stop when the misfit changes by less than 1e-6).  Each point
+#: starts from the previous point's gamma, much of which sits at its zero bound: the default bound push (0.01)
+#: moves all of it off the bound.  With bound_push = bound_frac
 #: = 1e-6 the start stays the previous optimum (medium ventricle, noisy point 5 from the true gamma of point 4:
 #: the misfit fell monotonically, 1.4e-2 after three iterations, where the defaults first raised it from 4.4e-2
 #: to 7.8e-2 through homotopies three times as long)
