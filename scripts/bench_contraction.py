@@ -157,10 +157,7 @@ def main(argv=None) -> int:
     gn_s = time.perf_counter() - t
     out.update(gauss_newton_s=gn_s, gauss_newton_over_forward=gn_s / fwd, n_residuals=problem.n_residuals)
     # (not timed) the matrix from the block solved exactly: what solving it to GAUSS_NEWTON_RTOL costs in accuracy
-    J = rf.residual_jacobian(gamma_new)
-    exact = 2.0 * (J.T @ J)
-    if problem.lam > 0 and problem.representation == "regional":
-        exact = exact + 2.0 * problem.lam * problem.K_reg.toarray()
+    exact = problem.gauss_newton_matrix(rf.residual_jacobian(gamma_new))
     rel = float(np.abs(np.asarray(ev_gn.gauss_newton) - exact).max() / np.abs(exact).max())
     out.update(gauss_newton_rel_error=rel)
     print(f"Gauss-Newton matrix ({problem.n_residuals} back-substitutions in one block, relative residual "

@@ -103,10 +103,18 @@ class ReducedFunctional:
     def n_controls(self) -> int:
         return self.controls.n
 
+    @staticmethod
+    def _key(m) -> bytes:
+        return np.asarray(m, float).reshape(-1).tobytes()
+
+    def cached(self, m) -> Evaluation | None:
+        """The cached :class:`Evaluation` at m, None if m was not evaluated or has left the cache."""
+        return self._cache.get(self._key(m))
+
     def evaluate(self, m, *, gradient: bool = True, gauss_newton: bool = False) -> Evaluation:
         """The (cached) :class:`Evaluation` at m with at least what is asked for."""
         m = np.asarray(m, float).reshape(-1)
-        key = m.tobytes()
+        key = self._key(m)
         self._points.add(hash(key))
         if gradient:
             self._gradient_points.add(hash(key))

@@ -38,6 +38,7 @@ where the strain entries that were not measured (NaN) are left out.
 """
 from __future__ import annotations
 
+import time
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import Any, Mapping
@@ -281,6 +282,14 @@ class LVContractionProblem:
             rows.insert(0, np.sqrt(self.alpha) / self.V_obs * self.volume.gradient(w)[free][None, :])
         return np.vstack(rows)
 
+    def gauss_newton_matrix(self, residual_jacobian: np.ndarray) -> np.ndarray:
+        """2 J^T J of the residuals' Jacobian dr/dm, plus the regulariser's exact 2 lam K (regional gamma)."""
+        J = np.asarray(residual_jacobian)
+        G = 2.0 * (J.T @ J)
+        if self.lam > 0 and self.representation == "regional":
+            G = G + 2.0 * self.lam * self.K_reg.toarray()
+        return G
+
     def objective_parts(self, w, gamma) -> dict[str, float]:
         """volume (I_vol), strain (I_strain), regularisation (||Grad gamma||^2) and total J; gamma is the
         P1 field or the controls."""
@@ -434,8 +443,6 @@ class ContractionMisfit(ReducedFunctional):
         return next(reversed(self._results.values())) if self._results else None
 
     def _forward(self, m) -> NewtonResult:
-        import time
-
         m = np.asarray(m, float).reshape(-1)
         key = m.tobytes()
         hit = self._results.get(key)
@@ -465,8 +472,6 @@ class ContractionMisfit(ReducedFunctional):
         return self._dRdg[1]
 
     def compute(self, m, *, gradient: bool, gauss_newton: bool) -> Evaluation:
-        import time
-
         p = self.problem
         res = self._forward(m)
         g_field = p.gamma_field(m)
@@ -475,13 +480,10 @@ class ContractionMisfit(ReducedFunctional):
         grad = gn = None
         if gauss_newton:
             started = time.perf_counter()
-            Jm = self.residual_jacobian(m, res, rtol=GAUSS_NEWTON_RTOL)
-            gn = 2.0 * (Jm.T @ Jm)
-            if p.lam > 0 and p.representation == "regional":
-                gn = gn + 2.0 * p.lam * p.K_reg.toarray()
+            gn = p.gauss_newton_matrix(self.residual_jacobian(m, res, rtol=GAUSS_NEWTON_RTOL))
             self.stats["gauss_newton_s"] += time.perf_counter() - started
         if gradient or gauss_newton or self.eager_gradient:
-            cached = self._cache.get(np.asarray(m, float).reshape(-1).tobytes())
+            cached = self.cached(m)
             if cached is not None and cached.gradient is not None:  # asked again, now with the GN matrix
                 grad = cached.gradient
             else:
