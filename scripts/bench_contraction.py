@@ -57,6 +57,8 @@ def main(argv=None) -> int:
     ap.add_argument("--lam", type=float, default=None, help="gradient regularisation of --fit (default: the package's)")
     ap.add_argument("--lbfgs-point", type=int, default=0, help="also fit this point (1-based) with L-BFGS")
     ap.add_argument("--lbfgs-max-iter", type=int, default=200)
+    ap.add_argument("--strain-covariance", default=None,
+                    help="strain-misfit weighting of --fit: identity (default), table-3.1 or CC,CR,CL,RR,RL,LL")
     ap.add_argument("--json", help="write the numbers here")
     args = ap.parse_args(argv)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -232,12 +234,13 @@ def main(argv=None) -> int:
                   f"I_vol {pf.parts['volume']:.2e}, I_strain {pf.parts['strain']:.2e} ({load()})", flush=True)
 
         model.set_material(material)
-        weights = {k: v for k, v in (("alpha", args.alpha), ("lam", args.lam)) if v is not None}
+        weights = {k: v for k, v in (("alpha", args.alpha), ("lam", args.lam),
+                                     ("strain_covariance", args.strain_covariance)) if v is not None}
         settings = ca.AssimilationSettings(**weights)
         res_fit = ca.assimilate(model, meas, settings, on_point=on_point)
         wall = time.perf_counter() - t
         errs = ca.assimilation_errors(model, res_fit, truth)
-        out.update(alpha=settings.alpha, lam=settings.lam, fit_wall_s=wall, fit_load_end=os.getloadavg(), errors=errs,
+        out.update(alpha=settings.alpha, lam=settings.lam, strain_covariance=settings.strain_covariance, fit_wall_s=wall, fit_load_end=os.getloadavg(), errors=errs,
                    iterations=[p.iterations for p in res_fit.points], material=res_fit.material)
         print(f"8-point assimilation (alpha {settings.alpha:g}, lambda {settings.lam:g}): {wall / 60:.1f} min (target <= 20 min on 2 cores); gamma_err "
               f"{errs['gamma_err']:.4f}, u_err {errs['u_err_mm']:.3f} mm; a, a_f = {res_fit.material['a']:.4f}, "

@@ -167,6 +167,9 @@ def test_passive_misfit_gradient_and_recovery_of_a_and_a_f(tiny_model):
     m = np.array([1.5, 2.2])
     tt = rf.taylor_test(m, np.array([0.3, -0.2]), h0=1e-2)
     assert min(tt.rates_1) > 1.9
+    weighted = cp.AtrialSystoleMisfit(tiny_model, p, V, eps, alpha=0.5, strain_covariance="table-3.1")
+    tt = weighted.taylor_test(m, np.array([0.3, -0.2]), h0=1e-2)
+    assert min(tt.rates_1) > 1.9 and weighted(m) != pytest.approx(rf(m), rel=1e-3)
     fit = cp.fit_passive(tiny_model, p, V, {**PAPER2_MATERIAL, "a": 1.5, "a_f": 2.2}, strains=eps, alpha=0.5)
     assert fit.success
     assert fit.params["a"] == pytest.approx(PAPER2_MATERIAL["a"], rel=1e-4)
@@ -247,6 +250,8 @@ def test_fit_contraction_recovers_clean_synthetic_data_and_resumes(tiny_data, tm
     (["--material", "{\"a\": -1, \"b\": 5, \"a_f\": 1, \"b_f\": 5}"], "a"),
     (["--truth", "/nonexistent/truth"], "truth"),
     (["--resolution", "4,x,1"], "resolution"),
+    (["--strain-covariance", "table-9"], "strain covariance"),
+    (["--strain-covariance", "1,0,0,1,0,-1"], "positive definite"),
 ])
 def test_fit_contraction_bad_options_are_one_line_exit_2(tiny_data, tmp_path, capsys, extra, needle):
     args = ["lv", "fit-contraction", "--mesh", str(tiny_data / "mesh.vtu"), "--strains",

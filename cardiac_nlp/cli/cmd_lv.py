@@ -328,7 +328,7 @@ def _contraction_settings(args):
                                 n_passive=args.passive_points, fit_material=not args.fix_material,
                                 passive_alpha=args.passive_alpha,
                                 material0=_material(args.material), max_gamma_increment=args.gamma_increment,
-                                ipopt=_ipopt_options(args.ipopt_option))
+                                ipopt=_ipopt_options(args.ipopt_option), strain_covariance=args.strain_covariance)
 
 
 def _sweep_points(text: str, contraction_points: list[int]) -> list[int] | None:
@@ -586,6 +586,9 @@ def _register_fit_contraction(sub) -> None:
                    help="weight of the volumes in the a, a_f fit (default: --alpha, i.e. volumes and strains); "
                         "1 = volumes only (eq. 3.15; ill-conditioned with noisy volumes)")
     m.add_argument("--spring", type=float, default=1.0, help="basal spring stiffness (kPa/mm, default 1.0)")
+    m.add_argument("--strain-covariance", default="identity",
+                   help="weighting of the strain misfit by the (c, r, l) noise covariance: identity (eq. 3.14, "
+                        "default), table-3.1 (speckle-tracking drift, thesis Table 3.1) or CC,CR,CL,RR,RL,LL")
     m.add_argument("--hessian", default="gauss-newton", help="gauss-newton (default) or limited-memory (L-BFGS)")
     m.add_argument("--ipopt-option", action="append", metavar="KEY=VALUE", help="extra IPOPT option (repeatable)")
     s = p.add_argument_group("alpha / lambda selection (L-criterion)")

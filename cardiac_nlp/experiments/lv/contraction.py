@@ -13,7 +13,9 @@ The data part is a weighted sum of squares of at most 52 residuals (17 x 3 strai
 
     r = [sqrt(alpha) (V(w) - V_obs) / V_obs,  sqrt(1 - alpha) (eps(w) - eps_obs)],   J = |r|^2 + lam g^T K g,
 
-where the strain entries that were not measured (NaN) are left out.
+where the strain entries that were not measured (NaN) are left out.  With a covariance Sigma of the strain
+noise (``strain_covariance``) the strain residuals are whitened per segment, M (eps(w) - eps_obs) with
+M^T M = trace(Sigma)/3 Sigma^-1 (generalised least squares, :mod:`.strain_weighting`).
 
 * :class:`ContractionModel` -- what all points of one ventricle share: geometry, the mechanics problem, the
   cavity-volume and segment-strain operators, the P1 stiffness K (||Grad gamma||^2 = gamma^T K gamma) and
@@ -53,6 +55,7 @@ from ...mechanics.problem import MechanicsProblem
 from ...nlp.controls import Controls
 from ...nlp.reduced import Evaluation, ReducedFunctional
 from .model import LVGeometry, cavity_volume, load_geometry, lv_mechanics, segment_strains
+from . import strain_weighting
 
 #: reduced HO-TI parameters of the coarse single-state problem (kPa, -): a, b, a_f, b_f
 DEFAULT_MATERIAL = {"a": 2.28, "b": 9.726, "a_f": 1.685, "b_f": 15.779}
@@ -195,6 +198,8 @@ class LVContractionProblem:
     max_pressure_increment: float = MAX_PRESSURE_INCREMENT
     representation: str = "regional"
     material: dict | None = None
+    #: (c, r, l) covariance of the strain noise (None: eq. 3.14's equal weights), see :mod:`.strain_weighting`
+    strain_covariance: np.ndarray | None = None
 
     def __post_init__(self):
         if self.representation not in REPRESENTATIONS:
@@ -213,6 +218,10 @@ class LVContractionProblem:
         if self.eps_obs.size != self.strain.n_obs:
             raise InputError(f"{self.eps_obs.size} strain observations for {self.strain.n_obs} model strains",
                              field="strains")
+        self.strain_covariance = strain_weighting.strain_covariance(self.strain_covariance)
+        #: M of the whitened strain residuals over the measured strains (None: equal weights)
+        self.whitening = (None if self.strain_covariance is None
+                           else strain_weighting.strain_whitening(self.strain_covariance, self.strain_mask))
 
     # -- controls ---------------------------------------------------------------------------------------
     @property
@@ -266,10 +275,14 @@ class LVContractionProblem:
     def n_residuals(self) -> int:
         return int(self.has_volume) + int(self.strain_mask.sum())
 
+    def _weigh(self, d):
+        """M d: the measured strain differences (or their Jacobian rows) whitened by the noise covariance."""
+        return d if self.whitening is None else self.whitening @ d
+
     def residuals(self, w) -> np.ndarray:
         """r (n_residuals,) with J_data = |r|^2 (see the module docstring)."""
         eps = self.strain.values(w)[self.strain_mask]
-        r = np.sqrt(1.0 - self.alpha) * (eps - self.eps_obs[self.strain_mask])
+        r = np.sqrt(1.0 - self.alpha) * self._weigh(eps - self.eps_obs[self.strain_mask])
         if self.has_volume:
             r = np.concatenate([[np.sqrt(self.alpha) * (self.volume.value(w) - self.V_obs) / self.V_obs], r])
         return r
@@ -277,7 +290,8 @@ class LVContractionProblem:
     def residual_state_jacobian(self, w) -> np.ndarray:
         """dr/dw over the free dofs, dense (n_residuals, n_free)."""
         free = self.mechanics.free
-        rows = [np.sqrt(1.0 - self.alpha) * self.strain.jacobian(w)[self.strain_mask][:, free].toarray()]
+        rows = [np.sqrt(1.0 - self.alpha) * sp.csr_matrix(self._weigh(self.strain.jacobian(w)[self.strain_mask]))
+                [:, free].toarray()]
         if self.has_volume:
             rows.insert(0, np.sqrt(self.alpha) / self.V_obs * self.volume.gradient(w)[free][None, :])
         return np.vstack(rows)
@@ -291,18 +305,19 @@ class LVContractionProblem:
         return G
 
     def objective_parts(self, w, gamma) -> dict[str, float]:
-        """volume (I_vol), strain (I_strain), regularisation (||Grad gamma||^2) and total J; gamma is the
-        P1 field or the controls."""
+        """volume (I_vol), strain (I_strain of eq. 3.11, equal weights), strain_weighted (the strain misfit
+        minimised: I_strain, or I_strain,W with a noise covariance), regularisation (||Grad gamma||^2) and
+        total J; gamma is the P1 field or the controls."""
         g = np.asarray(gamma, float).reshape(-1)
         if g.size != self.n_vertices:
             g = self.gamma_field(g)
-        eps = self.strain.values(w)
         mask = self.strain_mask
+        d = self.strain.values(w)[mask] - self.eps_obs[mask]
         V = self.volume.value(w)
         parts = {"volume": float(((self.V_obs - V) / self.V_obs) ** 2) if self.has_volume else 0.0,
-                 "strain": float(np.sum((self.eps_obs[mask] - eps[mask]) ** 2)),
+                 "strain": float(d @ d), "strain_weighted": float(np.sum(self._weigh(d) ** 2)),
                  "regularisation": float(g @ (self.K_reg @ g))}
-        parts["total"] = (self.alpha * parts["volume"] + (1 - self.alpha) * parts["strain"]
+        parts["total"] = (self.alpha * parts["volume"] + (1 - self.alpha) * parts["strain_weighted"]
                           + self.lam * parts["regularisation"])
         parts["volume_mL"] = float(V / 1000.0)
         return parts
@@ -310,9 +325,10 @@ class LVContractionProblem:
     def state_gradient(self, w) -> np.ndarray:
         """dJ/dw over all dofs."""
         mask = self.strain_mask
-        eps = self.strain.values(w)
-        res = np.where(mask, eps - np.where(mask, self.eps_obs, 0.0), 0.0)
-        g = (1 - self.alpha) * 2.0 * (self.strain.jacobian(w).T @ res)
+        d = self.strain.values(w)[mask] - self.eps_obs[mask]
+        if self.whitening is not None:
+            d = self.whitening.T @ (self.whitening @ d)
+        g = (1 - self.alpha) * 2.0 * (self.strain.jacobian(w)[mask].T @ d)
         if self.has_volume:
             V = self.volume.value(w)
             g = g + self.alpha * 2.0 * (V - self.V_obs) / self.V_obs ** 2 * self.volume.gradient(w)

@@ -70,7 +70,13 @@ def _build(problem: LVContractionProblem, gamma0, w0, formulation) -> Contractio
     eps = state.linear_observation("eps", B, problem.strain.offset[mask])
     reg = problem.K_reg.tocoo()
     a = problem.alpha
-    data = (1 - a) * sum((float(e) - eps[i]) ** 2 for i, e in enumerate(problem.eps_obs[mask]))
+    diff = [eps[i] - float(e) for i, e in enumerate(problem.eps_obs[mask])]
+    M = problem.whitening
+    if M is not None:  # whitened strain residuals (noise covariance), row by row of the block-diagonal M
+        M = M.tocsr()
+        diff = [sum(float(M.data[k]) * diff[M.indices[k]] for k in range(M.indptr[r], M.indptr[r + 1]))
+                for r in range(M.shape[0])]
+    data = (1 - a) * sum(d ** 2 for d in diff)
     if problem.has_volume:
         V = state.cavity_volume(problem.volume, name="V")
         data = data + a * ((problem.V_obs - V) / problem.V_obs) ** 2

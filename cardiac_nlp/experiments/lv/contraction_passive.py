@@ -11,6 +11,8 @@ With the Table 3.1 volume noise IPOPT then crawls along that valley (measured on
 40 iterations with 9-10 line-search trials each, not converged after 25 min).  ``alpha < 1`` adds the
 atrial-systole strains with the weight of eq. 3.14, alpha I_vol + (1 - alpha) I_strain, which separates them
 (alpha = 0.8: correlation 0.54, converged in 7 iterations on the same data); ``alpha = 1`` is eq. 3.15.
+With ``strain_covariance`` the strain residuals are whitened as in the contraction fits
+(:mod:`.strain_weighting`).
 
 :class:`AtrialSystoleMisfit` is the reduced functional: the states are solved in pressure order, each by
 homotopy from its own last equilibrium (a warm start; the first time by pressure continuation from the
@@ -32,12 +34,23 @@ from ...nlp.controls import Controls
 from ...nlp.minimize import minimize
 from ...nlp.reduced import Evaluation, ReducedFunctional
 from ...nlp.result import FitResult
+from . import strain_weighting
 from .contraction import INTERMEDIATE_RTOL, MAX_HALVINGS, MAX_PRESSURE_INCREMENT, ContractionModel, newton_options
 
 #: the estimated parameters (the exponents b, b_f stay fixed, thesis §3.2.7)
 PASSIVE_PARAMETERS = ("a", "a_f")
-#: bounds of the estimated parameters (kPa)
-PASSIVE_BOUNDS = (1e-2, 1e2)
+#: IPOPT options of the a, a_f fit.  Thesis §3.3 stops the passive fit when the misfit changes by less than 1e-9;
+#: here an iterate whose objective changes by less than 1e-8 of itself ends the fit once its optimality error is
+#: below acceptable_tol.  Without bounds the optimality error of noisy data stalls above 1e-10 at the
+#: optimum (the medium ventricle: the misfit constant to 7 digits from the fourth evaluation on, 18 evaluations
+#: and no end), so ``tol`` alone would not stop it
+PASSIVE_IPOPT_OPTIONS = {"tol": 1e-10, "acceptable_tol": 1e-6, "acceptable_obj_change_tol": 1e-8, "acceptable_iter": 1,
+                         "max_iter": 100}
+#: bounds of the estimated parameters (kPa).  The fit runs in log variables, which keep them positive; finite
+#: bounds would add a barrier term that moves IPOPT off a start that is already optimal (medium ventricle, clean
+#: data from the true a, a_f: 6 evaluations in 264 s with bounds [1e-2, 1e2], away to a_f = 2.44 and back, 1
+#: evaluation in 110 s without; noisy data: 6 evaluations in 281 s against 4 in 146 s)
+PASSIVE_BOUNDS = (0.0, np.inf)
 
 
 class AtrialSystoleMisfit(ReducedFunctional):
@@ -50,7 +63,7 @@ class AtrialSystoleMisfit(ReducedFunctional):
     def __init__(self, model: ContractionModel, pressures: Sequence[float], volumes_mL: Sequence[float],
                  strains: Sequence[np.ndarray] | None = None, *, alpha: float = 1.0,
                  parameters: Sequence[str] = PASSIVE_PARAMETERS, bounds=PASSIVE_BOUNDS,
-                 max_pressure_increment: float = MAX_PRESSURE_INCREMENT):
+                 max_pressure_increment: float = MAX_PRESSURE_INCREMENT, strain_covariance=None):
         pressures = np.asarray(pressures, float)
         volumes = np.asarray(volumes_mL, float) * 1000.0
         if pressures.size == 0 or pressures.size != volumes.size:
@@ -75,6 +88,10 @@ class AtrialSystoleMisfit(ReducedFunctional):
         n_obs = model.strain.n_obs
         self.eps_obs = [np.full(n_obs, np.nan) if strains is None else np.asarray(e, float).reshape(n_obs)
                         for e in (strains if strains is not None else [None] * pressures.size)]
+        cov = strain_weighting.strain_covariance(strain_covariance)
+        #: per point: M of the whitened strain residuals over its measured strains (None: equal weights)
+        self.whitening = [None if cov is None else strain_weighting.strain_whitening(cov, np.isfinite(e))
+                          for e in self.eps_obs]
         self.parameters = tuple(parameters)
         pb = model.mechanics
         self.solver = ContinuationSolver(pb, max_increment={"pressure:endo": max_pressure_increment},
@@ -97,8 +114,11 @@ class AtrialSystoleMisfit(ReducedFunctional):
             C.append(np.sqrt(self.alpha) / self.V_obs[i] * vol.gradient(w)[pb.free][None, :])
         mask = np.isfinite(self.eps_obs[i])
         if self.alpha < 1 and mask.any():
-            r.append(np.sqrt(1 - self.alpha) * (st.values(w)[mask] - self.eps_obs[i][mask]))
-            C.append(np.sqrt(1 - self.alpha) * st.jacobian(w)[mask][:, pb.free].toarray())
+            d, D = st.values(w)[mask] - self.eps_obs[i][mask], st.jacobian(w)[mask][:, pb.free]
+            if self.whitening[i] is not None:
+                d, D = self.whitening[i] @ d, self.whitening[i] @ D
+            r.append(np.sqrt(1 - self.alpha) * d)
+            C.append(np.sqrt(1 - self.alpha) * D.toarray())
         return np.concatenate(r), np.vstack(C)
 
     def compute(self, m, *, gradient: bool, gauss_newton: bool) -> Evaluation:
@@ -154,7 +174,7 @@ def identifiability(gauss_newton: np.ndarray, params: Sequence[float], names: Se
 
 def fit_passive(model: ContractionModel, pressures, volumes_mL, material0: Mapping[str, float] | None = None, *,
                 strains=None, alpha: float = 1.0, parameters: Sequence[str] = PASSIVE_PARAMETERS,
-                options: Mapping | None = None) -> FitResult:
+                options: Mapping | None = None, strain_covariance=None) -> FitResult:
     """a, a_f (b, b_f fixed at ``material0``/the model's values) from the atrial-systole points, IPOPT with
     the Gauss-Newton Hessian in log variables from ``material0``.  ``report["states"]`` holds the equilibria,
     ``report["material"]`` the full parameter set and ``report["identifiability"]`` the correlation of the
@@ -162,9 +182,10 @@ def fit_passive(model: ContractionModel, pressures, volumes_mL, material0: Mappi
     if material0:
         model.set_material(material0)
     start = model.material
-    rf = AtrialSystoleMisfit(model, pressures, volumes_mL, strains, alpha=alpha, parameters=parameters)
+    rf = AtrialSystoleMisfit(model, pressures, volumes_mL, strains, alpha=alpha, parameters=parameters,
+                             strain_covariance=strain_covariance)
     m0 = [start[p] for p in parameters]
-    opts = {"tol": 1e-10, "acceptable_tol": 1e-8, "max_iter": 100, **dict(options or {})}
+    opts = {**PASSIVE_IPOPT_OPTIONS, **dict(options or {})}
     res = minimize(rf, m0, method="ipopt", hessian="gauss-newton", scaling="log", options=opts)
     fitted = {**start, **{k: float(res.params[k]) for k in parameters}}
     model.set_material(fitted)

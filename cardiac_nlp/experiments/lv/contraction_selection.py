@@ -64,7 +64,7 @@ def sweep(model: ContractionModel, meas: LVMeasurements, reference: Assimilation
                 parts.append(pf.parts)
                 iters += pf.iterations
             means = mean_misfits(parts, n_strains)
-            data = [s.alpha * p["volume"] + (1 - s.alpha) * p["strain"] for p in parts]
+            data = [s.alpha * p["volume"] + (1 - s.alpha) * p.get("strain_weighted", p["strain"]) for p in parts]
             row = {"value": float(value), **means, "data_mean": float(np.mean(data)) if data else float("nan"),
                    "iterations": iters, "failed_points": fails}
             if checkpoint is not None:

@@ -40,6 +40,7 @@ from .contraction import (MAX_GAMMA_INCREMENT, MAX_PRESSURE_INCREMENT, PAPER2_FI
                           contraction_model, newton_options)
 from .data import DIRECTIONS, N_SEGMENTS, LVMeasurements
 from .model import PAPER2_MATERIAL
+from .strain_weighting import TABLE_3_1_COVARIANCE
 
 #: thesis §3.2.4: cavity pressures of the eight synthetic measurement points (kPa)
 PAPER2_PRESSURES = (0.93, 2.0, 4.8, 4.8, 3.6, 2.4, 1.2, 0.0)
@@ -47,10 +48,6 @@ PAPER2_PRESSURES = (0.93, 2.0, 4.8, 4.8, 3.6, 2.4, 1.2, 0.0)
 PAPER2_PASSIVE_POINTS = 3
 #: Table 3.1: mean (c, r, l) of one step of the strain-noise random walk
 TABLE_3_1_MEAN = np.array([0.006, -0.013, 0.01])
-#: Table 3.1: covariance (c, r, l) of one step (the table gives x 1e-4, upper triangle)
-TABLE_3_1_COVARIANCE = 1e-4 * np.array([[1.43, 0.73, 0.66],
-                                         [0.73, 6.80, 6.31],
-                                         [0.66, 6.31, 7.26]])
 #: standard deviation of the volume noise (mL)
 VOLUME_NOISE_SD_ML = 4.3
 #: default contraction wave: amplitude, width in normalised depth

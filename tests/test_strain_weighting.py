@@ -1,0 +1,87 @@
+"""Strain-misfit weighting by the noise covariance: the whitening, its marginal for missing strains, the
+covariance specs a user gives, and the whitened misfit in both solve paths (objective and gradient)."""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from cardiac_nlp.errors import InputError
+from cardiac_nlp.experiments.lv import strain_weighting as sw
+
+
+def test_whitening_is_the_normalised_inverse_covariance_per_segment():
+    S = sw.TABLE_3_1_COVARIANCE
+    s = np.trace(S) / 3
+    rng = np.random.default_rng(0)
+    d = rng.standard_normal(3 * 4)
+    M = sw.strain_whitening(S, np.ones(12, bool))
+    expected = sum(s * seg @ np.linalg.solve(S, seg) for seg in d.reshape(4, 3))
+    assert np.sum((M @ d) ** 2) == pytest.approx(expected, rel=1e-12)
+    # an isotropic covariance is eq. 3.14's equal weights, whatever its size
+    assert np.allclose(sw.strain_whitening(4e-4 * np.eye(3), np.ones(6, bool)).toarray(), np.eye(6))
+
+
+def test_missing_strains_use_the_marginal_covariance_of_the_measured_ones():
+    S = sw.TABLE_3_1_COVARIANCE
+    s = np.trace(S) / 3
+    measured = np.array([True, False, True, False, False, False, True, True, True])
+    M = sw.strain_whitening(S, measured)
+    assert M.shape == (5, 5)  # segment 2 unmeasured: no rows
+    d = np.arange(1.0, 6.0)
+    sub = S[np.ix_([0, 2], [0, 2])]
+    expected = s * d[:2] @ np.linalg.solve(sub, d[:2]) + s * d[2:] @ np.linalg.solve(S, d[2:])
+    assert np.sum((M @ d) ** 2) == pytest.approx(expected, rel=1e-12)
+
+
+def test_covariance_specs_and_their_errors():
+    assert sw.strain_covariance(None) is None and sw.strain_covariance("identity") is None
+    assert np.array_equal(sw.strain_covariance("Table-3.1"), sw.TABLE_3_1_COVARIANCE)
+    six = sw.strain_covariance("1.43e-4,0.73e-4,0.66e-4,6.8e-4,6.31e-4,7.26e-4")
+    assert np.allclose(six, sw.TABLE_3_1_COVARIANCE, rtol=1e-12, atol=0)
+    for bad, needle in [("table-9", "unknown strain covariance"), ("1,2,3", "6 entries"),
+                        ([[1, 0, 0], [0, 1, 0], [0, 0, -1]], "positive definite"),
+                        ("1,2,0,1,0,1", "positive definite"), ([[1, 0.5, 0], [0, 1, 0], [0, 0, 1]], "symmetric")]:
+        with pytest.raises(InputError, match=needle):
+            sw.strain_covariance(bad)
+
+
+@pytest.fixture(scope="module")
+def weighted_lv():
+    from cardiac_nlp.experiments.lv import contraction as lv
+
+    p = lv.make_lv_problem(resolution=(3, 6, 1))
+    return dataclasses.replace(p, strain_covariance="table-3.1")
+
+
+def test_whitened_contraction_gradient_taylor_and_residuals(weighted_lv):
+    from cardiac_nlp.experiments.lv import contraction as lv
+
+    p = weighted_lv
+    rf = lv.ContractionMisfit(p)
+    rng = np.random.default_rng(1)
+    g0 = 0.03 + 0.01 * rng.random(p.n_gamma)
+    tt = rf.taylor_test(g0, rng.standard_normal(p.n_gamma), h0=2e-3)
+    assert min(tt.rates_1) > 1.9, tt
+    w = rf.state(g0)
+    parts = p.objective_parts(w, g0)
+    r = p.residuals(w)
+    # |r|^2 is the whitened data part; the thesis's unweighted I_strain is reported beside it
+    assert r @ r == pytest.approx(p.alpha * parts["volume"] + (1 - p.alpha) * parts["strain_weighted"], rel=1e-12)
+    assert parts["strain_weighted"] != pytest.approx(parts["strain"], rel=1e-3)
+    J = rf.residual_jacobian(g0)
+    adj = rf.gradient(g0)
+    assert np.abs(2 * J.T @ r + 2 * p.lam * (p.K_reg @ g0) - adj).max() <= 1e-8 * np.abs(adj).max()
+
+
+def test_whitened_misfit_is_the_same_in_the_full_space_model(weighted_lv):
+    import pyomo.environ as pyo
+
+    from cardiac_nlp.experiments.lv import contraction as lv
+    from cardiac_nlp.experiments.lv import contraction_fullspace as lvf
+
+    tight = dataclasses.replace(weighted_lv, newton=lv.newton_options(atol=1e-9))
+    nlp = lvf.build_full_space(tight, 0.03)
+    parts = tight.objective_parts(nlp.state_vector(), nlp.gamma())
+    assert pyo.value(nlp.model.misfit) == pytest.approx(parts["total"], rel=1e-10)
