@@ -66,17 +66,14 @@ def _build(problem: LVContractionProblem, gamma0, w0, formulation) -> Contractio
     model.state = pyo.Block()
     state = builder.add_state(model.state, "contraction", problem.inputs(g0), w0, control_fields(controls, gam))
     mask = problem.strain_mask
-    B = problem.strain.B[mask]
-    eps = state.linear_observation("eps", B, problem.strain.offset[mask])
+    B, offset, obs = problem.strain.B[mask], problem.strain.offset[mask], problem.eps_obs[mask]
+    if problem.whitening is not None:  # whitened strains M eps = (M B) w + M offset against M eps_obs
+        M = problem.whitening
+        B, offset, obs = M @ B, M @ offset, M @ obs
+    eps = state.linear_observation("eps", B, offset)
     reg = problem.K_reg.tocoo()
     a = problem.alpha
-    diff = [eps[i] - float(e) for i, e in enumerate(problem.eps_obs[mask])]
-    M = problem.whitening
-    if M is not None:  # whitened strain residuals (noise covariance), row by row of the block-diagonal M
-        M = M.tocsr()
-        diff = [sum(float(M.data[k]) * diff[M.indices[k]] for k in range(M.indptr[r], M.indptr[r + 1]))
-                for r in range(M.shape[0])]
-    data = (1 - a) * sum(d ** 2 for d in diff)
+    data = (1 - a) * sum((float(e) - eps[i]) ** 2 for i, e in enumerate(obs))
     if problem.has_volume:
         V = state.cavity_volume(problem.volume, name="V")
         data = data + a * ((problem.V_obs - V) / problem.V_obs) ** 2
