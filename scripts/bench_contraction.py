@@ -216,7 +216,8 @@ def main(argv=None) -> int:
             r = lv.ContractionMisfit(p, w_start=prev_w, start_inputs=p.inputs(prev_gamma))
             opts = {**ca.GAMMA_IPOPT_OPTIONS, **({"max_iter": args.lbfgs_max_iter} if hess != "gauss-newton" else {})}
             t = time.perf_counter()
-            fit = minimize(r, prev_gamma, hessian=hess, scaling="none", options=opts)
+            fit = minimize(r, prev_gamma, hessian=hess, scaling="none", options=opts,
+                           objective_change_tol=ca.GAMMA_OBJECTIVE_CHANGE)
             rows[hess] = {"iterations": fit.iterations, "evaluations": fit.evaluations, "wall_s": time.perf_counter() - t,
                           "objective": fit.objective, "status": fit.status, "load": os.getloadavg()}
             print(f"point {j + 1} with {hess}: {fit.iterations} iterations, {fit.evaluations} evaluations, "

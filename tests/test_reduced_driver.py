@@ -168,6 +168,75 @@ def test_failed_evaluations_become_shorter_steps_and_the_start_must_be_solvable(
     assert slsqp.params["gamma"][0] <= 0.5 and np.isfinite(slsqp.objective)
 
 
+def test_trial_step_limit_shortens_steps_without_evaluating_and_keeps_the_minimiser():
+    """With ``max_trial_step`` no point farther than the limit from IPOPT's iterate is ever evaluated (the
+    driver rejects it before the functional sees it), and the fit reaches the same minimiser."""
+    class Recorded(SmoothedField):
+        def __init__(self, *a, **k):
+            super().__init__(*a, **k)
+            self.points = []
+
+        def compute(self, m, *, gradient, gauss_newton):
+            self.points.append(np.array(m))
+            return super().compute(m, gradient=gradient, gauss_newton=gauss_newton)
+
+    n, limit = 200, 0.05
+    tight = {"tol": 1e-12, "acceptable_tol": 1e-12}
+    free = minimize_ipopt(SmoothedField(n, seed=7), np.zeros(n), hessian="gauss-newton", scaling="none",
+                          options=tight)
+    rf = Recorded(n, seed=7)
+    rf.max_trial_step = limit
+    res = minimize_ipopt(rf, np.zeros(n), hessian="gauss-newton", scaling="none", options=tight)
+    assert res.success and res.counts["step_rejections"] > 0 and "step_rejections" not in free.counts
+    steps = [np.abs(b - a).max() for a, b in zip(rf.points, rf.points[1:])]
+    # every evaluated point is within the limit of the one before (an iterate or a rejected-free trial)
+    assert max(steps) <= limit * (1 + 1e-9), max(steps)
+    assert res.iterations > free.iterations  # the limit costs iterations on this cheap problem ...
+    exact = exact_minimiser(rf)
+    assert np.abs(res.x - exact).max() < 1e-6 and np.abs(free.x - exact).max() < 1e-6  # ... not the answer
+
+
+def test_the_start_evaluated_before_ipopt_is_ipopts_first_point():
+    """The driver moves the start into the bounds as IPOPT would, so the start's evaluation (the objective
+    scaling) is IPOPT's first point: on the bounds [0, 0.9], a start at 0 costs one evaluation, not two."""
+    from cardiac_nlp.nlp.minimize import interior_start
+
+    lo, hi = np.array([0.0, 0.0, -np.inf, 1.0]), np.array([0.9, 0.9, np.inf, np.inf])
+    x = interior_start([0.0, 0.9, 3.0, 1.0], lo, hi, {"bound_push": 1e-6, "bound_frac": 1e-6})
+    assert x[0] == pytest.approx(0.9e-6 * 1.01) and x[1] == pytest.approx(0.9 - 0.9e-6 * 1.01)
+    assert x[2] == 3.0 and x[3] == pytest.approx(1.0 + 1e-6 * 1.01)
+
+    class Counted(SmoothedField):
+        def __init__(self, *a, **k):
+            super().__init__(*a, **k)
+            self.points = []
+
+        def compute(self, m, *, gradient, gauss_newton):
+            self.points.append(np.array(m))
+            return super().compute(m, gradient=gradient, gauss_newton=gauss_newton)
+
+    rf = Counted(50, seed=2)
+    minimize_ipopt(rf, np.zeros(50), hessian="gauss-newton", scaling="none",
+                   options={"bound_push": 1e-6, "bound_frac": 1e-6, "max_iter": 1})
+    distinct = {p.tobytes() for p in rf.points}
+    assert np.all(rf.points[0] > 0) and len(distinct) == rf.evaluations == 2  # the start and one step
+
+
+def test_absolute_objective_change_tolerance_ends_the_fit_in_the_objectives_units():
+    """``objective_change_tol`` is an absolute change of J: a loose one ends the fit earlier than a tight
+    one, whatever the start misfit (IPOPT sees the objective scaled by 1 / f(x0))."""
+    its = {}
+    for scale in (1.0, 1e3):
+        for tol in (1e-2, 1e-12):
+            rf = SmoothedField(300, seed=4)
+            rf.H, rf.c = rf.H * scale, rf.c * scale
+            res = minimize_ipopt(rf, np.full(300, 0.45), hessian="limited-memory", scaling="none",
+                                 options={"tol": 1e-14, "acceptable_tol": 1e3, "acceptable_iter": 1},
+                                 objective_change_tol=tol * scale)
+            its[scale, tol] = res.iterations
+    assert its[1.0, 1e-2] < its[1.0, 1e-12] and its[1e3, 1e-2] < its[1e3, 1e-12]
+
+
 def test_unsupported_hessians_are_input_errors():
     class NoGN(SmoothedField):
         supports_gauss_newton = False

@@ -27,6 +27,18 @@ IPOPT (:func:`minimize_ipopt`)
   misfit -- unless f(x0) <= :data:`ZERO_OBJECTIVE`: a start at a zero-residual minimum (clean synthetic
   data, started at the truth), whose rounding-level gradient that scaling would blow up into a search
   IPOPT cannot finish; ``options`` are passed verbatim to IPOPT and win over :data:`IPOPT_DEFAULTS`.
+* The start is moved into the bounds as IPOPT's initialisation would move it (:func:`interior_start`), so the
+  evaluation that sets the objective scaling is IPOPT's first point (one forward solve and one adjoint
+  fewer per fit: a factorisation of the medium ventricle per contraction point).
+* A functional with ``max_trial_step`` (the largest change of any control from IPOPT's iterate to a trial
+  point) has longer trial points rejected before they are evaluated, as an evaluation error: IPOPT halves
+  the step, at no cost.  The contraction fits use it because a homotopy's cost grows with the step: the
+  interior-point barrier sends the first Gauss-Newton steps from gamma = 0 to changes of 0.36 at a vertex,
+  at 44-60 s each, with the misfit rising (medium ventricle, clean point 4, two fits side by side: 18
+  iterations and 374 s without the limit, 17 and 236 s with 0.1, 22 and 289 s with 0.05; the same gamma_err
+  0.0052).  The count is ``counts["step_rejections"]``.
+* ``objective_change_tol``: an absolute change of the objective between iterations that makes an iterate
+  acceptable (the thesis's stopping rule for the gamma fits), converted to IPOPT's scaled objective.
 * ``history``: one entry per IPOPT iteration (from the ``intermediate`` callback), with the iterate's
   controls when there are at most :data:`HISTORY_MAX_CONTROLS` of them.
 
@@ -181,9 +193,17 @@ class _IpoptCallbacks:
         self.history: list[dict] = []
         self.iterations = 0
         self.problem = None
+        self.max_step = obj.rf.max_trial_step
+        self.iterate: np.ndarray | None = None  # controls of IPOPT's current iterate (with a trial-step limit)
+        self.step_rejections = 0
 
     def objective(self, x):
         import cyipopt
+        if self.max_step is not None and self.iterate is not None:
+            step = float(np.max(np.abs(self.obj.scaling.to_m(np.asarray(x, float)) - self.iterate), initial=0.0))
+            if step > self.max_step:
+                self.step_rejections += 1
+                raise cyipopt.CyIpoptEvaluationError(f"trial step {step:.3g} beyond {self.max_step:.3g}")
         try:
             return self.obj.f(x)
         except ConvergenceError as exc:
@@ -228,13 +248,18 @@ class _IpoptCallbacks:
                  "d_norm": float(d_norm), "alpha_pr": float(alpha_pr), "ls_trials": int(ls_trials),
                  "restoration": bool(alg_mod)}
         controls = self.obj.rf.controls
-        if self.problem is not None and controls.n <= HISTORY_MAX_CONTROLS:
+        keep = controls.n <= HISTORY_MAX_CONTROLS
+        if self.problem is not None and (keep or self.max_step is not None):
             try:
                 it = self.problem.get_current_iterate(scaled=False)
             except Exception:  # pragma: no cover - an IPOPT without iterate access
                 it = None
             if it is not None:
-                entry["params"] = controls.split(self.obj.scaling.to_m(it["x"]))
+                m = self.obj.scaling.to_m(it["x"])
+                if self.max_step is not None:
+                    self.iterate = None if alg_mod else m  # no limit in the restoration phase
+                if keep:
+                    entry["params"] = controls.split(m)
         self.history.append(entry)
         return True
 
@@ -297,12 +322,15 @@ def _finish(rf: ReducedFunctional, obj: _Objective, x: np.ndarray, started: floa
 
 def minimize_ipopt(rf: ReducedFunctional, m0, *, hessian: str = "limited-memory", scaling="log",
                    reference=None, gradient: str = "adjoint", fd_step: float = 1e-6,
-                   options: Mapping[str, Any] | None = None) -> FitResult:
+                   options: Mapping[str, Any] | None = None,
+                   objective_change_tol: float | None = None) -> FitResult:
     """Minimise ``rf`` with IPOPT from the physical start ``m0`` (see the module docstring).
 
     ``scaling``: ``log`` | ``ref`` (with ``reference`` magnitudes) | ``none`` or a
     :class:`~cardiac_nlp.nlp.controls.Scaling`; ``gradient="fd"`` replaces the adjoint by finite
-    differences (comparisons only).
+    differences (comparisons only).  ``objective_change_tol``: a change of the objective (in its own units,
+    not scaled by 1 / f(x0)) between iterations below which an iterate is acceptable (IPOPT's
+    ``acceptable_obj_change_tol`` in the scaled objective; the fit ends after ``acceptable_iter`` of them).
     """
     if hessian not in HESSIANS:
         raise InputError(f"unknown hessian '{hessian}'", field="hessian", fix=f"use {', '.join(HESSIANS)}")
@@ -313,13 +341,34 @@ def minimize_ipopt(rf: ReducedFunctional, m0, *, hessian: str = "limited-memory"
     m0, sc, x0, lo, hi = _start(rf, m0, scaling, reference)
     obj = _Objective(rf, sc, gradient, fd_step)
     try:
-        return _solve_ipopt(rf, obj, x0, lo, hi, hessian, pattern, options, started, stats0)
+        return _solve_ipopt(rf, obj, x0, lo, hi, hessian, pattern, options, started, stats0, objective_change_tol)
     finally:
         obj.close()
 
 
-def _solve_ipopt(rf, obj, x0, lo, hi, hessian, pattern, options, started, stats0) -> FitResult:
+def interior_start(x0, lo, hi, options: Mapping[str, Any] | None = None) -> np.ndarray:
+    """x0 moved into the bounds as IPOPT's initialisation would move it (``bound_push``, ``bound_frac``),
+    with a 1 % margin so that IPOPT keeps it: the start evaluated before the solve (the objective scaling
+    1 / f(x0)) is then IPOPT's first point, and its forward solve and adjoint are not repeated."""
+    opts = {**IPOPT_DEFAULTS, **dict(options or {})}
+    push, frac = float(opts.get("bound_push", 0.01)), float(opts.get("bound_frac", 0.01))
+    x = np.array(x0, float)
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    low, high = np.isfinite(lo), np.isfinite(hi)
+    width = np.full(x.shape, np.inf)
+    both = low & high
+    width[both] = hi[both] - lo[both]
+    for side, bound, sign in ((low, lo, 1.0), (high, hi, -1.0)):
+        b = bound[side]
+        inner = b + sign * 1.01 * np.minimum(push * np.maximum(1.0, np.abs(b)), frac * width[side])
+        x[side] = np.maximum(x[side], inner) if sign > 0 else np.minimum(x[side], inner)
+    return x
+
+
+def _solve_ipopt(rf, obj, x0, lo, hi, hessian, pattern, options, started, stats0,
+                 objective_change_tol=None) -> FitResult:
     sc = obj.scaling
+    x0 = interior_start(x0, lo, hi, options)
     f0 = obj.f(x0)  # the start must be solvable: a ConvergenceError here propagates
     cb = _IpoptCallbacks(obj, hessian, pattern)
     problem = IpoptCProblem(n=rf.n_controls, m=0, problem_obj=cb, lb=np.where(np.isfinite(lo), lo, -1e20),
@@ -327,6 +376,8 @@ def _solve_ipopt(rf, obj, x0, lo, hi, hessian, pattern, options, started, stats0
     cb.problem = problem
     opts = dict(IPOPT_DEFAULTS)
     opts["obj_scaling_factor"] = 1.0 / f0 if f0 > ZERO_OBJECTIVE else 1.0
+    if objective_change_tol is not None:
+        opts["acceptable_obj_change_tol"] = float(objective_change_tol) * opts["obj_scaling_factor"]
     if hessian == "limited-memory":
         opts["hessian_approximation"] = "limited-memory"
     opts.update(options or {})
@@ -343,9 +394,13 @@ def _solve_ipopt(rf, obj, x0, lo, hi, hessian, pattern, options, started, stats0
     name = {"limited-memory": "ipopt-lbfgs", "gauss-newton": "ipopt-gauss-newton", "exact": "ipopt-exact"}[hessian]
     settings = {"scaling": sc.kind, "gradient": obj.gradient_kind, "hessian": hessian,
                 "ipopt_options": {k: v for k, v in opts.items() if k != "sb"}}
-    return _finish(rf, obj, x, started, stats0, status=status, message=msg, success=status in (0, 1),
-                   iterations=cb.iterations, history=cb.history, z_lower=np.asarray(info["mult_x_L"], float) / d,
-                   z_upper=np.asarray(info["mult_x_U"], float) / d, optimizer=name, settings=settings)
+    result = _finish(rf, obj, x, started, stats0, status=status, message=msg, success=status in (0, 1),
+                     iterations=cb.iterations, history=cb.history,
+                     z_lower=np.asarray(info["mult_x_L"], float) / d, z_upper=np.asarray(info["mult_x_U"], float) / d,
+                     optimizer=name, settings=settings)
+    if cb.max_step is not None:
+        result.counts["step_rejections"] = cb.step_rejections
+    return result
 
 
 def minimize_slsqp(rf: ReducedFunctional, m0, *, scaling="log", reference=None, gradient: str = "adjoint",
@@ -426,5 +481,5 @@ def minimize(rf: ReducedFunctional, m0, *, method: str = "ipopt", **options) -> 
     raise InputError(f"unknown optimizer '{method}'", field="optimizer", fix=f"use {' or '.join(METHODS)}")
 
 
-__all__ = ["minimize", "minimize_ipopt", "minimize_slsqp", "fd_gradient", "IPOPT_DEFAULTS", "SLSQP_DEFAULTS",
+__all__ = ["minimize", "minimize_ipopt", "minimize_slsqp", "fd_gradient", "interior_start", "IPOPT_DEFAULTS", "SLSQP_DEFAULTS",
            "HESSIANS", "METHODS"]

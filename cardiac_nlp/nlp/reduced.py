@@ -64,6 +64,10 @@ class ReducedFunctional:
     #: the subclass computes the gradient with every forward solve (cheap where the adjoint reuses Newton's
     #: factorisation); drivers switch it off when they difference the objective instead
     eager_gradient: bool = False
+    #: largest change of any control between an optimiser's iterate and its trial points (None: no limit).
+    #: IPOPT's drivers reject a longer trial point before evaluating it, and the line search shortens the
+    #: step; for functionals whose forward solve costs grow with the step (homotopies)
+    max_trial_step: float | None = None
 
     def __init__(self, controls: Controls):
         self.controls = controls

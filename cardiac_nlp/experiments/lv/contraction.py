@@ -77,6 +77,8 @@ INTERMEDIATE_RTOL = 1e-2
 #: Paper II fibres: helix angle 40 degrees at the endocardium to -50 degrees at the epicardium (§3.2.3)
 PAPER2_FIBRE_ANGLES = (40.0, -50.0)
 REPRESENTATIONS = ("regional", "global")
+#: largest change of gamma at any vertex from an optimiser's iterate to its trial points (5 homotopy increments)
+MAX_TRIAL_STEP = 0.1
 #: relative residual of the 52 block adjoint solves of the Gauss-Newton matrix
 GAUSS_NEWTON_RTOL = 0.5
 
@@ -435,6 +437,7 @@ class ContractionMisfit(ReducedFunctional):
 
     supports_gauss_newton = True
     eager_gradient = True
+    max_trial_step = MAX_TRIAL_STEP
     #: forward results (state, factorisation) kept for Gauss-Newton matrices asked after a line search
     results_kept = 3
 

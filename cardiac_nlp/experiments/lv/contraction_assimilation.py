@@ -36,13 +36,18 @@ from .strain_weighting import strain_covariance
 log = logging.getLogger(__name__)
 
 HESSIANS = ("gauss-newton", "limited-memory")
-#: IPOPT options of the gamma fits (thesis §3.3: stop when the misfit changes by less than 1e-6).  Each point
+#: thesis §3.3: a gamma fit ends when the misfit changes by less than 1e-6 from one iteration to the next
+#: (absolute; here twice in a row, with IPOPT's ``acceptable_tol`` on the scaled dual infeasibility).  Medium
+#: ventricle, clean point 4: 15 iterations against 17 with 1e-6 relative to the start misfit, the misfit
+#: 0.06 % higher, gamma_err 0.0053 against 0.0052
+GAMMA_OBJECTIVE_CHANGE = 1e-6
+#: IPOPT options of the gamma fits.  Each point
 #: starts from the previous point's gamma, much of which sits at its zero bound: the default bound push (0.01)
 #: moves all of it off the bound.  With bound_push = bound_frac
 #: = 1e-6 the start stays the previous optimum (medium ventricle, noisy point 5 from the true gamma of point 4:
 #: the misfit fell monotonically, 1.4e-2 after three iterations, where the defaults first raised it from 4.4e-2
 #: to 7.8e-2 through homotopies three times as long)
-GAMMA_IPOPT_OPTIONS = {"tol": 1e-7, "acceptable_tol": 1e-4, "acceptable_obj_change_tol": 1e-6, "acceptable_iter": 2,
+GAMMA_IPOPT_OPTIONS = {"tol": 1e-7, "acceptable_tol": 1e-4, "acceptable_iter": 2,
                        "max_iter": 200, "bound_push": 1e-6, "bound_frac": 1e-6}
 
 
@@ -203,12 +208,12 @@ def fit_point(model: ContractionModel, meas: LVMeasurements, k: int, settings: A
                                   strain_covariance=settings.strain_covariance)
     rf = ContractionMisfit(problem, w_start=w_start, start_inputs=start_inputs)
     m0 = rf.controls.clip(problem.field_to_controls(gamma0))
-    try:
-        initial = rf.evaluate(m0, gradient=False).report["parts"]
+    try:  # the state only: IPOPT's first point is m0 pushed into the bounds, where the adjoint is computed
+        initial = problem.objective_parts(rf.state(m0), m0)
     except ConvergenceError as exc:
         raise ConvergenceError(f"point {k + 1}: the forward model fails at the start of the fit ({exc})") from exc
     res = minimize(rf, m0, method="ipopt", hessian=settings.hessian, scaling="none",
-                   options=settings.ipopt_options())
+                   options=settings.ipopt_options(), objective_change_tol=GAMMA_OBJECTIVE_CHANGE)
     m = np.asarray(res.x, float)
     w = rf.state(m)
     parts = problem.objective_parts(w, m)
@@ -308,4 +313,4 @@ def settings_dict(settings: AssimilationSettings) -> dict[str, Any]:
 
 
 __all__ = ["AssimilationSettings", "AssimilationResult", "PointFit", "assimilate", "fit_point", "model_observations",
-           "assimilation_errors", "check_truth", "misfit_means", "settings_dict", "GAMMA_IPOPT_OPTIONS", "HESSIANS"]
+           "assimilation_errors", "check_truth", "misfit_means", "settings_dict", "GAMMA_IPOPT_OPTIONS", "GAMMA_OBJECTIVE_CHANGE", "HESSIANS"]
