@@ -56,6 +56,18 @@ class SmoothedField(ReducedFunctional):
         return self.H @ v
 
 
+class RecordedField(SmoothedField):
+    """SmoothedField that keeps every point it is evaluated at."""
+
+    def __init__(self, *a, **k):
+        super().__init__(*a, **k)
+        self.points = []
+
+    def compute(self, m, *, gradient, gauss_newton):
+        self.points.append(np.array(m))
+        return super().compute(m, gradient=gradient, gauss_newton=gauss_newton)
+
+
 def kkt_violation(rf: SmoothedField, m) -> float:
     """|m - P(m - grad J(m))|_inf, P the projection on the bounds: zero exactly at the bound-constrained
     minimiser (an interior-point iterate stays O(mu / z) off its active bounds)."""
@@ -171,20 +183,11 @@ def test_failed_evaluations_become_shorter_steps_and_the_start_must_be_solvable(
 def test_trial_step_limit_shortens_steps_without_evaluating_and_keeps_the_minimiser():
     """With ``max_trial_step`` no point farther than the limit from IPOPT's iterate is ever evaluated (the
     driver rejects it before the functional sees it), and the fit reaches the same minimiser."""
-    class Recorded(SmoothedField):
-        def __init__(self, *a, **k):
-            super().__init__(*a, **k)
-            self.points = []
-
-        def compute(self, m, *, gradient, gauss_newton):
-            self.points.append(np.array(m))
-            return super().compute(m, gradient=gradient, gauss_newton=gauss_newton)
-
     n, limit = 200, 0.05
     tight = {"tol": 1e-12, "acceptable_tol": 1e-12}
     free = minimize_ipopt(SmoothedField(n, seed=7), np.zeros(n), hessian="gauss-newton", scaling="none",
                           options=tight)
-    rf = Recorded(n, seed=7)
+    rf = RecordedField(n, seed=7)
     rf.max_trial_step = limit
     res = minimize_ipopt(rf, np.zeros(n), hessian="gauss-newton", scaling="none", options=tight)
     assert res.success and res.counts["step_rejections"] > 0 and "step_rejections" not in free.counts
@@ -206,16 +209,7 @@ def test_the_start_evaluated_before_ipopt_is_ipopts_first_point():
     assert x[0] == pytest.approx(0.9e-6 * 1.01) and x[1] == pytest.approx(0.9 - 0.9e-6 * 1.01)
     assert x[2] == 3.0 and x[3] == pytest.approx(1.0 + 1e-6 * 1.01)
 
-    class Counted(SmoothedField):
-        def __init__(self, *a, **k):
-            super().__init__(*a, **k)
-            self.points = []
-
-        def compute(self, m, *, gradient, gauss_newton):
-            self.points.append(np.array(m))
-            return super().compute(m, gradient=gradient, gauss_newton=gauss_newton)
-
-    rf = Counted(50, seed=2)
+    rf = RecordedField(50, seed=2)
     minimize_ipopt(rf, np.zeros(50), hessian="gauss-newton", scaling="none",
                    options={"bound_push": 1e-6, "bound_frac": 1e-6, "max_iter": 1})
     distinct = {p.tobytes() for p in rf.points}
