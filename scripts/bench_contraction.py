@@ -59,6 +59,8 @@ def main(argv=None) -> int:
     ap.add_argument("--lbfgs-max-iter", type=int, default=200)
     ap.add_argument("--strain-covariance", default=None,
                     help="strain-misfit weighting of --fit: identity (default), table-3.1 or CC,CR,CL,RR,RL,LL")
+    ap.add_argument("--strain-noise", default=None, help="strain noise over the points of --fit: independent "
+                    "(default) or bridge")
     ap.add_argument("--json", help="write the numbers here")
     args = ap.parse_args(argv)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
@@ -236,12 +238,13 @@ def main(argv=None) -> int:
 
         model.set_material(material)
         weights = {k: v for k, v in (("alpha", args.alpha), ("lam", args.lam),
-                                     ("strain_covariance", args.strain_covariance)) if v is not None}
+                                     ("strain_covariance", args.strain_covariance),
+                                     ("strain_noise", args.strain_noise)) if v is not None}
         settings = ca.AssimilationSettings(**weights)
         res_fit = ca.assimilate(model, meas, settings, on_point=on_point)
         wall = time.perf_counter() - t
         errs = ca.assimilation_errors(model, res_fit, truth)
-        out.update(alpha=settings.alpha, lam=settings.lam, strain_covariance=settings.strain_covariance, fit_wall_s=wall, fit_load_end=os.getloadavg(), errors=errs,
+        out.update(alpha=settings.alpha, lam=settings.lam, strain_covariance=settings.strain_covariance, strain_noise=settings.strain_noise, fit_wall_s=wall, fit_load_end=os.getloadavg(), errors=errs,
                    iterations=[p.iterations for p in res_fit.points], material=res_fit.material)
         print(f"8-point assimilation (alpha {settings.alpha:g}, lambda {settings.lam:g}): {wall / 60:.1f} min (target <= 20 min on 2 cores); gamma_err "
               f"{errs['gamma_err']:.4f}, u_err {errs['u_err_mm']:.3f} mm; a, a_f = {res_fit.material['a']:.4f}, "

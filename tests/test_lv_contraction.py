@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import types
 
 import numpy as np
 import pytest
@@ -170,12 +171,47 @@ def test_passive_misfit_gradient_and_recovery_of_a_and_a_f(tiny_model):
     weighted = cp.AtrialSystoleMisfit(tiny_model, p, V, eps, alpha=0.5, strain_covariance="table-3.1")
     tt = weighted.taylor_test(m, np.array([0.3, -0.2]), h0=1e-2)
     assert min(tt.rates_1) > 1.9 and weighted(m) != pytest.approx(rf(m), rel=1e-3)
+    # per-point noise variances (the bridge model) divide each point's whitened strain misfit
+    bridged = cp.AtrialSystoleMisfit(tiny_model, p, V, eps, alpha=0.0, strain_covariance="table-3.1",
+                                     strain_variances=[0.5, 1.0, 2.0])
+    parts = [cp.AtrialSystoleMisfit(tiny_model, [pk], [Vk], [ek], alpha=0.0, strain_covariance="table-3.1")
+             for pk, Vk, ek in zip(p, V, eps)]
+    assert bridged(m) == pytest.approx(sum(f(m) / v for f, v in zip(parts, [0.5, 1.0, 2.0])), rel=1e-8)
     fit = cp.fit_passive(tiny_model, p, V, {**PAPER2_MATERIAL, "a": 1.5, "a_f": 2.2}, strains=eps, alpha=0.5)
     assert fit.success
     assert fit.params["a"] == pytest.approx(PAPER2_MATERIAL["a"], rel=1e-4)
     assert fit.params["a_f"] == pytest.approx(PAPER2_MATERIAL["a_f"], rel=1e-4)
     assert -1 < fit.report["identifiability"]["correlation"] < 1
     tiny_model.set_material(PAPER2_MATERIAL)
+
+
+def test_bridge_noise_model_weighs_each_point_by_its_variance(tiny_data, monkeypatch):
+    """With ``strain_noise = "bridge"`` the gamma fit of point k is built with v_k of the drift-corrected walk."""
+    from cardiac_nlp.experiments.lv import contraction_assimilation as ca
+    from cardiac_nlp.experiments.lv import strain_weighting as sw
+    from cardiac_nlp.experiments.lv.data import load_measurements
+
+    meas = load_measurements(tiny_data / "strains.csv", tiny_data / "volumes.csv")
+    seen = {}
+
+    class Built(Exception):
+        pass
+
+    def capture(model, **kw):
+        seen.update(kw)
+        raise Built
+
+    monkeypatch.setattr(ca, "contraction_problem", capture)
+    model = types.SimpleNamespace(segment_ids=list(range(1, 18)))
+    v = sw.strain_noise_variances(meas.times, "bridge")
+    for k in (3, 7):
+        with pytest.raises(Built):
+            ca.fit_point(model, meas, k, ca.AssimilationSettings(strain_noise="bridge"), None, None, {}, {})
+        assert seen["strain_variance"] == pytest.approx(v[k], rel=1e-12)
+    assert v[3] > v[7]  # mid-cycle strains are noisier than those near the closing of the cycle
+    with pytest.raises(Built):
+        ca.fit_point(model, meas, 3, ca.AssimilationSettings(), None, None, {}, {})
+    assert seen["strain_variance"] == 1.0
 
 
 # ------------------------------------------------------------------------------------------ CLI workflow
@@ -252,6 +288,7 @@ def test_fit_contraction_recovers_clean_synthetic_data_and_resumes(tiny_data, tm
     (["--resolution", "4,x,1"], "resolution"),
     (["--strain-covariance", "table-9"], "strain covariance"),
     (["--strain-covariance", "1,0,0,1,0,-1"], "positive definite"),
+    (["--strain-noise", "brownian"], "strain noise"),
 ])
 def test_fit_contraction_bad_options_are_one_line_exit_2(tiny_data, tmp_path, capsys, extra, needle):
     args = ["lv", "fit-contraction", "--mesh", str(tiny_data / "mesh.vtu"), "--strains",

@@ -47,6 +47,41 @@ def test_covariance_specs_and_their_errors():
             sw.strain_covariance(bad)
 
 
+def test_bridge_variances_are_those_of_the_generated_noise():
+    """v_k of the drift-corrected random walk against the covariance of 4,000 generated noise histories."""
+    from cardiac_nlp.experiments.lv.contraction_synthetic import strain_noise
+
+    times = np.arange(1.0, 9.0)
+    v = sw.strain_noise_variances(times, "bridge")
+    assert np.allclose(v, [k * (9 - k) / 9 for k in range(1, 9)], rtol=1e-12)
+    rng = np.random.default_rng(3)
+    W = np.concatenate([strain_noise(rng, times) for _ in range(235)], axis=1)  # (8, 3995, 3)
+    S = sw.TABLE_3_1_COVARIANCE
+    for k in range(times.size):
+        sample = np.cov(W[k].T)
+        assert np.allclose(sample, v[k] * S, rtol=0.1, atol=0.1 * v[k] * np.abs(S).max()), k
+    # unevenly spaced points: the general formula, checked the same way
+    times = np.array([1.0, 1.5, 4.0, 6.0])
+    v = sw.strain_noise_variances(times, "bridge")
+    W = np.concatenate([strain_noise(rng, times) for _ in range(235)], axis=1)
+    for k in range(times.size):
+        assert np.trace(np.cov(W[k].T)) == pytest.approx(v[k] * np.trace(S), rel=0.1), k
+    assert np.array_equal(sw.strain_noise_variances(times), np.ones(4))
+
+
+def test_point_variance_scales_the_whitening_and_bad_times_are_refused():
+    S = sw.TABLE_3_1_COVARIANCE
+    measured = np.ones(6, bool)
+    M1, M2 = sw.strain_whitening(S, measured), sw.strain_whitening(S, measured, 2.0)
+    assert np.allclose(M2.toarray(), M1.toarray() / np.sqrt(2.0), rtol=1e-12)
+    assert sw.strain_whitening(None, measured) is None  # eq. 3.14 unweighted: no matrix at all
+    assert np.allclose(sw.strain_whitening(None, measured, 4.0).toarray(), 0.5 * np.eye(6))
+    with pytest.raises(InputError, match="reference frame"):
+        sw.strain_noise_variances([0.0, 1.0, 2.0], "bridge")
+    with pytest.raises(InputError, match="unknown strain noise model"):
+        sw.strain_noise_variances([1.0, 2.0], "brownian")
+
+
 @pytest.fixture(scope="module")
 def weighted_lv():
     from cardiac_nlp.experiments.lv import contraction as lv

@@ -328,7 +328,8 @@ def _contraction_settings(args):
                                 n_passive=args.passive_points, fit_material=not args.fix_material,
                                 passive_alpha=args.passive_alpha,
                                 material0=_material(args.material), max_gamma_increment=args.gamma_increment,
-                                ipopt=_ipopt_options(args.ipopt_option), strain_covariance=args.strain_covariance)
+                                ipopt=_ipopt_options(args.ipopt_option), strain_covariance=args.strain_covariance,
+                                strain_noise=args.strain_noise)
 
 
 def _sweep_points(text: str, contraction_points: list[int]) -> list[int] | None:
@@ -589,6 +590,10 @@ def _register_fit_contraction(sub) -> None:
     m.add_argument("--strain-covariance", default="identity",
                    help="weighting of the strain misfit by the (c, r, l) noise covariance: identity (eq. 3.14, "
                         "default), table-3.1 (speckle-tracking drift, thesis Table 3.1) or CC,CR,CL,RR,RL,LL")
+    m.add_argument("--strain-noise", default="independent",
+                   help="strain noise over the points: independent (default: each point weighed alike) or bridge "
+                        "(drift-corrected random walk: a point's strains weighed by 1 / its noise variance "
+                        "factor, largest mid-cycle; times counted from the reference frame)")
     m.add_argument("--hessian", default="gauss-newton", help="gauss-newton (default) or limited-memory (L-BFGS)")
     m.add_argument("--ipopt-option", action="append", metavar="KEY=VALUE", help="extra IPOPT option (repeatable)")
     s = p.add_argument_group("alpha / lambda selection (L-criterion)")

@@ -202,6 +202,8 @@ class LVContractionProblem:
     material: dict | None = None
     #: (c, r, l) covariance of the strain noise (None: eq. 3.14's equal weights), see :mod:`.strain_weighting`
     strain_covariance: np.ndarray | None = None
+    #: v of this point: its strain noise has covariance v Sigma (:func:`.strain_weighting.strain_noise_variances`)
+    strain_variance: float = 1.0
 
     def __post_init__(self):
         if self.representation not in REPRESENTATIONS:
@@ -222,8 +224,8 @@ class LVContractionProblem:
                              field="strains")
         self.strain_covariance = strain_weighting.strain_covariance(self.strain_covariance)
         #: M of the whitened strain residuals over the measured strains (None: equal weights)
-        self.whitening = (None if self.strain_covariance is None
-                           else strain_weighting.strain_whitening(self.strain_covariance, self.strain_mask))
+        self.whitening = strain_weighting.strain_whitening(self.strain_covariance, self.strain_mask,
+                                                           float(self.strain_variance))
 
     # -- controls ---------------------------------------------------------------------------------------
     @property

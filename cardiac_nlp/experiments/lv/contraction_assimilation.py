@@ -31,7 +31,7 @@ from .contraction import (DEFAULT_ALPHA, DEFAULT_LAMBDA, GAMMA_MAX, MAX_GAMMA_IN
 from .contraction_errors import displacement_error, gamma_error, mean_misfits
 from .contraction_passive import PASSIVE_PARAMETERS, fit_passive
 from .data import LVMeasurements
-from .strain_weighting import strain_covariance
+from .strain_weighting import strain_covariance, strain_noise_variances
 
 log = logging.getLogger(__name__)
 
@@ -72,6 +72,9 @@ class AssimilationSettings:
     #: weighting of the strain misfit: ``identity`` (eq. 3.14), ``table-3.1`` or the six entries CC, CR, CL,
     #: RR, RL, LL of the (c, r, l) noise covariance (:mod:`.strain_weighting`), in the passive and gamma fits
     strain_covariance: Any = "identity"
+    #: strain noise over the time points: ``independent`` (every point weighed alike) or ``bridge`` (the
+    #: drift-corrected random walk of speckle tracking: point k's misfit divided by its variance factor v_k)
+    strain_noise: str = "independent"
 
     def __post_init__(self):
         if self.representation not in REPRESENTATIONS:
@@ -85,6 +88,7 @@ class AssimilationSettings:
             raise InputError(f"gamma increment {self.max_gamma_increment} outside (0, 0.5]", field="gamma_increment",
                              fix="Algorithm 1 of the thesis uses 0.02")
         strain_covariance(self.strain_covariance)  # a clear error before any solve
+        strain_noise_variances([], self.strain_noise)
 
     def ipopt_options(self) -> dict:
         return {**GAMMA_IPOPT_OPTIONS, **dict(self.ipopt)}
@@ -174,7 +178,8 @@ def _passive_stage(model: ContractionModel, meas: LVMeasurements, settings: Assi
         strains = [meas.strain_vector(k, model.segment_ids) for k in range(n)]
         res = fit_passive(model, meas.pressure_kPa[:n], meas.volume_mL[:n], settings.material0, strains=strains,
                           alpha=settings.alpha if settings.passive_alpha is None else settings.passive_alpha,
-                          parameters=PASSIVE_PARAMETERS, strain_covariance=settings.strain_covariance)
+                          parameters=PASSIVE_PARAMETERS, strain_covariance=settings.strain_covariance,
+                          strain_variances=strain_noise_variances(meas.times, settings.strain_noise)[:n])
         states = list(res.report.pop("states"))
         material = dict(res.report["material"])
         fit = res.to_dict()
@@ -205,7 +210,8 @@ def fit_point(model: ContractionModel, meas: LVMeasurements, k: int, settings: A
                                   representation=settings.representation, material=material,
                                   max_gamma_increment=settings.max_gamma_increment,
                                   max_pressure_increment=settings.max_pressure_increment,
-                                  strain_covariance=settings.strain_covariance)
+                                  strain_covariance=settings.strain_covariance,
+                                  strain_variance=float(strain_noise_variances(meas.times, settings.strain_noise)[k]))
     rf = ContractionMisfit(problem, w_start=w_start, start_inputs=start_inputs)
     m0 = rf.controls.clip(problem.field_to_controls(gamma0))
     try:  # the state only: IPOPT's first point is m0 pushed into the bounds, where the adjoint is computed

@@ -65,7 +65,8 @@ class AtrialSystoleMisfit(ReducedFunctional):
     def __init__(self, model: ContractionModel, pressures: Sequence[float], volumes_mL: Sequence[float],
                  strains: Sequence[np.ndarray] | None = None, *, alpha: float = 1.0,
                  parameters: Sequence[str] = PASSIVE_PARAMETERS, bounds=PASSIVE_BOUNDS,
-                 max_pressure_increment: float = MAX_PRESSURE_INCREMENT, strain_covariance=None):
+                 max_pressure_increment: float = MAX_PRESSURE_INCREMENT, strain_covariance=None,
+                 strain_variances: Sequence[float] | None = None):
         pressures = np.asarray(pressures, float)
         volumes = np.asarray(volumes_mL, float) * 1000.0
         if pressures.size == 0 or pressures.size != volumes.size:
@@ -91,9 +92,13 @@ class AtrialSystoleMisfit(ReducedFunctional):
         self.eps_obs = [np.full(n_obs, np.nan) if strains is None else np.asarray(e, float).reshape(n_obs)
                         for e in (strains if strains is not None else [None] * pressures.size)]
         cov = strain_weighting.strain_covariance(strain_covariance)
+        variances = np.ones(pressures.size) if strain_variances is None else np.asarray(strain_variances, float)
+        if variances.shape != (pressures.size,):
+            raise InputError(f"{variances.size} strain noise variances for {pressures.size} points",
+                             field="strain_noise")
         #: per point: M of the whitened strain residuals over its measured strains (None: equal weights)
-        self.whitening = [None if cov is None else strain_weighting.strain_whitening(cov, np.isfinite(e))
-                          for e in self.eps_obs]
+        self.whitening = [strain_weighting.strain_whitening(cov, np.isfinite(e), float(v))
+                          for e, v in zip(self.eps_obs, variances)]
         self.parameters = tuple(parameters)
         pb = model.mechanics
         self.solver = ContinuationSolver(pb, max_increment={"pressure:endo": max_pressure_increment},
@@ -176,7 +181,8 @@ def identifiability(gauss_newton: np.ndarray, params: Sequence[float], names: Se
 
 def fit_passive(model: ContractionModel, pressures, volumes_mL, material0: Mapping[str, float] | None = None, *,
                 strains=None, alpha: float = 1.0, parameters: Sequence[str] = PASSIVE_PARAMETERS,
-                options: Mapping | None = None, strain_covariance=None) -> FitResult:
+                options: Mapping | None = None, strain_covariance=None,
+                strain_variances: Sequence[float] | None = None) -> FitResult:
     """a, a_f (b, b_f fixed at ``material0``/the model's values) from the atrial-systole points, IPOPT with
     the Gauss-Newton Hessian in log variables from ``material0``.  ``report["states"]`` holds the equilibria,
     ``report["material"]`` the full parameter set and ``report["identifiability"]`` the correlation of the
@@ -185,7 +191,7 @@ def fit_passive(model: ContractionModel, pressures, volumes_mL, material0: Mappi
         model.set_material(material0)
     start = model.material
     rf = AtrialSystoleMisfit(model, pressures, volumes_mL, strains, alpha=alpha, parameters=parameters,
-                             strain_covariance=strain_covariance)
+                             strain_covariance=strain_covariance, strain_variances=strain_variances)
     m0 = [start[p] for p in parameters]
     opts = {**PASSIVE_IPOPT_OPTIONS, **dict(options or {})}
     res = minimize(rf, m0, method="ipopt", hessian="gauss-newton", scaling="log", options=opts)

@@ -40,7 +40,7 @@ from .contraction import (MAX_GAMMA_INCREMENT, MAX_PRESSURE_INCREMENT, PAPER2_FI
                           contraction_model, newton_options)
 from .data import DIRECTIONS, N_SEGMENTS, LVMeasurements
 from .model import PAPER2_MATERIAL
-from .strain_weighting import TABLE_3_1_COVARIANCE
+from .strain_weighting import TABLE_3_1_COVARIANCE, cycle_end
 
 #: thesis §3.2.4: cavity pressures of the eight synthetic measurement points (kPa)
 PAPER2_PRESSURES = (0.93, 2.0, 4.8, 4.8, 3.6, 2.4, 1.2, 0.0)
@@ -115,8 +115,7 @@ def strain_noise(rng: np.random.Generator, times: Sequence[float], n_segments: i
     times = np.asarray(times, float)
     n_t = times.size
     if t_end is None:
-        step = (times[-1] - t_reference) / n_t if n_t else 1.0
-        t_end = times[-1] + step
+        t_end = cycle_end(times, t_reference)
     steps = rng.multivariate_normal(np.asarray(mean, float), np.asarray(covariance, float),
                                     size=(n_t + 1, n_segments))  # (n_t + 1, n_seg, 3)
     walk = np.cumsum(steps, axis=0)

@@ -20,6 +20,18 @@ upper-triangle entries CC, CR, CL, RR, RL, LL) into Sigma.
 Measured on the medium ventricle (2,668 vertices, noisy synthetic data of Table 3.1's model, point 6 fitted
 from the true gamma of point 5, lambda = 1e-3): gamma error 0.030 and displacement error 0.97 mm with the
 Table 3.1 weighting, 0.057 and 1.31 mm with eq. 3.14's equal weights.
+
+Noise over time (``strain_noise``).  Speckle-tracking drift is a random walk: one step of covariance Sigma per
+measurement step, W_k = z_1 + ... + z_k.  The clinical curves are drift-corrected, W_k - f_k W_N with
+f_k = (t_k - t_0) / (t_N - t_0) and t_N the closing of the cycle one mean step after the last point, so the
+noise of point k has covariance v_k Sigma with
+
+    v_k = k - 2 f_k k + f_k^2 N        (equally spaced points: v_k = k (N - k) / N, a Gaussian bridge),
+
+largest mid-cycle (v = 2.2 at points 4 and 5 of the 8-point cycle) and smallest at its ends (0.89 at points
+1 and 8).  ``independent`` weighs every point's strains alike (v_k = 1, eq. 3.14); ``bridge`` divides point
+k's strain misfit by v_k, its maximum-likelihood weight when each point is fitted on its own.  Times count
+from the reference frame (t_0 = 0, strain zero), as ``lv synthetic`` writes them.
 """
 from __future__ import annotations
 
@@ -38,6 +50,35 @@ TABLE_3_1_COVARIANCE = 1e-4 * np.array([[1.43, 0.73, 0.66],
 NAMED_COVARIANCES = {"identity": np.eye(3), "table-3.1": TABLE_3_1_COVARIANCE}
 #: strain directions per segment, in the order of the observation vectors
 N_DIRECTIONS = 3
+#: models of the strain noise over the time points (module docstring)
+STRAIN_NOISE_MODELS = ("independent", "bridge")
+
+
+def cycle_end(times: Sequence[float], t_reference: float = 0.0) -> float:
+    """Time at which the cycle closes, back at the reference: one mean measurement step after the last point."""
+    times = np.asarray(times, float)
+    if times.size == 0:
+        return t_reference + 1.0
+    return float(times[-1] + (times[-1] - t_reference) / times.size)
+
+
+def strain_noise_variances(times: Sequence[float], model: str = "independent",
+                           t_reference: float = 0.0) -> np.ndarray:
+    """v_k per time point: the strain noise of point k has covariance v_k Sigma (module docstring)."""
+    times = np.asarray(times, float)
+    if model not in STRAIN_NOISE_MODELS:
+        raise InputError(f"unknown strain noise model '{model}'", field="strain_noise",
+                         fix=f"use {' or '.join(STRAIN_NOISE_MODELS)}")
+    if model == "independent":
+        return np.ones(times.size)
+    if times.size and (times[0] <= t_reference or np.any(np.diff(times) <= 0)):
+        raise InputError(f"the bridge noise model needs increasing times after the reference frame t = "
+                         f"{t_reference:g}, got {times[0]:g} first", field="time",
+                         fix="count the times from the reference frame (e.g. 1, 2, ... for the points)")
+    n_steps = np.arange(1, times.size + 1, dtype=float)
+    total = times.size + 1.0
+    f = (times - t_reference) / (cycle_end(times, t_reference) - t_reference)
+    return n_steps - 2.0 * f * n_steps + f * f * total
 
 
 def strain_covariance(spec) -> np.ndarray | None:
@@ -69,14 +110,21 @@ def strain_covariance(spec) -> np.ndarray | None:
     return a
 
 
-def strain_whitening(covariance: np.ndarray, measured: Sequence[bool]) -> sp.csr_matrix:
-    """M (n_measured x n_measured), block-diagonal per segment, with |M d|^2 = sum_segments s d^T Sigma^-1 d
-    over the measured entries of a segment-major (c, r, l) strain vector (``measured``: its finite entries)."""
+def strain_whitening(covariance: np.ndarray | None, measured: Sequence[bool],
+                     variance: float = 1.0) -> sp.csr_matrix | None:
+    """M (n_measured x n_measured), block-diagonal per segment, with |M d|^2 = sum_segments s d^T Sigma^-1 d / v
+    over the measured entries of a segment-major (c, r, l) strain vector (``measured``: its finite entries);
+    ``covariance`` None: Sigma = I; ``variance``: v of the point (:func:`strain_noise_variances`).  None when
+    both are the identity (eq. 3.14's unweighted misfit)."""
+    if covariance is None and variance == 1.0:
+        return None
+    if not (np.isfinite(variance) and variance > 0):
+        raise InputError(f"strain noise variance factor {variance} must be > 0", field="strain_noise")
     mask = np.asarray(measured, bool).reshape(-1)
     if mask.size % N_DIRECTIONS:
         raise InputError(f"{mask.size} strains are not whole segments of (c, r, l)", field="strains")
-    S = np.asarray(covariance, float)
-    s = np.trace(S) / N_DIRECTIONS
+    S = np.eye(N_DIRECTIONS) if covariance is None else np.asarray(covariance, float)
+    s = np.trace(S) / N_DIRECTIONS / float(variance)
     blocks = []
     for seg in mask.reshape(-1, N_DIRECTIONS):
         if not seg.any():
@@ -88,4 +136,5 @@ def strain_whitening(covariance: np.ndarray, measured: Sequence[bool]) -> sp.csr
     return sp.block_diag(blocks, format="csr")
 
 
-__all__ = ["strain_covariance", "strain_whitening", "TABLE_3_1_COVARIANCE", "NAMED_COVARIANCES"]
+__all__ = ["strain_covariance", "strain_whitening", "strain_noise_variances", "cycle_end", "TABLE_3_1_COVARIANCE",
+           "NAMED_COVARIANCES", "STRAIN_NOISE_MODELS"]
