@@ -10,6 +10,10 @@
    :func:`~cardiac_nlp.nlp.minimize.minimize` (IPOPT with the 52-residual Gauss-Newton matrix by default, or
    L-BFGS).
 
+The strain misfits of both stages are whitened by the noise covariance (``strain_covariance``) and, with
+``strain_noise = "bridge"``, divided point by point by the variance factor of the drift-corrected random walk
+(:mod:`.strain_weighting`).
+
 Every finished stage is a checkpoint unit (``passive``, ``point-04``, ...) holding the fitted gamma and state,
 so an interrupted run resumes at the first unfinished point.  :func:`assimilate` returns an
 :class:`AssimilationResult`; with the truth of a synthetic cycle :func:`assimilation_errors` gives the
