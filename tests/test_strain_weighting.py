@@ -76,8 +76,8 @@ def test_point_variance_scales_the_whitening_and_bad_times_are_refused():
     assert np.allclose(M2.toarray(), M1.toarray() / np.sqrt(2.0), rtol=1e-12)
     assert sw.strain_whitening(None, measured) is None  # eq. 3.14 unweighted: no matrix at all
     assert np.allclose(sw.strain_whitening(None, measured, 4.0).toarray(), 0.5 * np.eye(6))
-    with pytest.raises(InputError, match="reference frame"):
-        sw.strain_noise_variances([0.0, 1.0, 2.0], "bridge")
+    with pytest.raises(InputError, match="volumes.csv.*reference frame"):
+        sw.strain_noise_variances([0.0, 1.0, 2.0], "bridge", source="volumes.csv")
     with pytest.raises(InputError, match="unknown strain noise model"):
         sw.strain_noise_variances([1.0, 2.0], "brownian")
 

@@ -183,7 +183,8 @@ def _passive_stage(model: ContractionModel, meas: LVMeasurements, settings: Assi
         res = fit_passive(model, meas.pressure_kPa[:n], meas.volume_mL[:n], settings.material0, strains=strains,
                           alpha=settings.alpha if settings.passive_alpha is None else settings.passive_alpha,
                           parameters=PASSIVE_PARAMETERS, strain_covariance=settings.strain_covariance,
-                          strain_variances=strain_noise_variances(meas.times, settings.strain_noise)[:n])
+                          strain_variances=strain_noise_variances(meas.times, settings.strain_noise,
+                                                                   source=meas.source)[:n])
         states = list(res.report.pop("states"))
         material = dict(res.report["material"])
         fit = res.to_dict()
@@ -215,7 +216,8 @@ def fit_point(model: ContractionModel, meas: LVMeasurements, k: int, settings: A
                                   max_gamma_increment=settings.max_gamma_increment,
                                   max_pressure_increment=settings.max_pressure_increment,
                                   strain_covariance=settings.strain_covariance,
-                                  strain_variance=float(strain_noise_variances(meas.times, settings.strain_noise)[k]))
+                                  strain_variance=float(strain_noise_variances(meas.times, settings.strain_noise,
+                                                                               source=meas.source)[k]))
     rf = ContractionMisfit(problem, w_start=w_start, start_inputs=start_inputs)
     m0 = rf.controls.clip(problem.field_to_controls(gamma0))
     try:  # the state only: IPOPT's first point is m0 pushed into the bounds, where the adjoint is computed

@@ -62,9 +62,10 @@ def cycle_end(times: Sequence[float], t_reference: float = 0.0) -> float:
     return float(times[-1] + (times[-1] - t_reference) / times.size)
 
 
-def strain_noise_variances(times: Sequence[float], model: str = "independent",
-                           t_reference: float = 0.0) -> np.ndarray:
-    """v_k per time point: the strain noise of point k has covariance v_k Sigma (module docstring)."""
+def strain_noise_variances(times: Sequence[float], model: str = "independent", t_reference: float = 0.0, *,
+                           source: str | None = None) -> np.ndarray:
+    """v_k per time point: the strain noise of point k has covariance v_k Sigma (module docstring);
+    ``source``: the file the times come from, named in errors."""
     times = np.asarray(times, float)
     if model not in STRAIN_NOISE_MODELS:
         raise InputError(f"unknown strain noise model '{model}'", field="strain_noise",
@@ -73,7 +74,7 @@ def strain_noise_variances(times: Sequence[float], model: str = "independent",
         return np.ones(times.size)
     if times.size and (times[0] <= t_reference or np.any(np.diff(times) <= 0)):
         raise InputError(f"the bridge noise model needs increasing times after the reference frame t = "
-                         f"{t_reference:g}, got {times[0]:g} first", field="time",
+                         f"{t_reference:g}, got {times[0]:g} first", field="time", source=source,
                          fix="count the times from the reference frame (e.g. 1, 2, ... for the points)")
     n_steps = np.arange(1, times.size + 1, dtype=float)
     total = times.size + 1.0
