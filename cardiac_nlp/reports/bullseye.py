@@ -3,7 +3,8 @@
 Rings from the outside: basal (segments 1-6), mid (7-12), apical (13-16), the apex (17) in the centre.
 Anterior (1, 7, 13) is at the top, the septum (2-3, 8-9, 14) on the left, inferior (4, 10, 15) at the
 bottom and lateral (5-6, 11-12, 16) on the right -- the view from the apex used by echo software.  Segments
-without a value (NaN, or absent) are grey; ``marked`` segments get a thick outline (e.g. scar).
+without a value (NaN, or absent) are grey; ``marked`` segments get a thick outline (e.g. scar).  The
+numbering is that of :mod:`cardiac_nlp.geometry.aha`.
 """
 from __future__ import annotations
 
@@ -31,13 +32,26 @@ def segment_wedges() -> dict[int, tuple[float, float, float, float]]:
     return out
 
 
-def plot_bullseye(ax, values: Mapping[int, float], *, cmap: str = "viridis", vmin=None, vmax=None,
-                  label: str = "", marked=(), fmt: str = "{:.2f}", title: str = ""):
-    """Draw the bull's-eye of ``values`` {segment: value} on ``ax``; returns the ScalarMappable."""
+def _segment_values(values) -> dict[int, float]:
+    """{segment: finite value} of a mapping {segment: value} or a sequence of the 17 values in segment order."""
+    if not isinstance(values, Mapping):
+        arr = np.asarray(values, float).reshape(-1)
+        if arr.size != 17:
+            raise ValueError(f"a bull's-eye takes 17 segment values, got {arr.size}")
+        values = {k + 1: v for k, v in enumerate(arr)}
+    return {int(k): float(v) for k, v in values.items() if v is not None and np.isfinite(v)}
+
+
+def plot_bullseye(ax, values, *, cmap: str = "viridis", vmin=None, vmax=None, label: str = "", marked=(),
+                  fmt: str = "{:.2f}", title: str = "", numbers: bool = True, labels: bool = True,
+                  fontsize: float = 6.5):
+    """Draw the bull's-eye of ``values`` ({segment: value}, or the 17 values in segment order) on ``ax``;
+    ``labels``: write the values, with the segment ``numbers`` (smaller, towards each wedge's outer edge);
+    returns the ScalarMappable for a colour bar."""
     import matplotlib as mpl
     from matplotlib.patches import Wedge
 
-    vals = {int(k): float(v) for k, v in values.items() if v is not None and np.isfinite(v)}
+    vals = _segment_values(values)
     finite = list(vals.values())
     lo = vmin if vmin is not None else (min(finite) if finite else 0.0)
     hi = vmax if vmax is not None else (max(finite) if finite else 1.0)
@@ -52,12 +66,25 @@ def plot_bullseye(ax, values: Mapping[int, float], *, cmap: str = "viridis", vmi
         colour = cm(norm(v)) if v is not None else (0.85, 0.85, 0.85, 1.0)
         ax.add_patch(Wedge((0, 0), r1, t0, t1, width=r1 - r0, facecolor=colour,
                            edgecolor="k" if seg not in marked else "crimson", lw=0.8 if seg not in marked else 2.5))
-        rm = 0.5 * (r0 + r1) if seg != 17 else 0.0
+        if not labels:
+            continue
         tm = np.radians(0.5 * (t0 + t1))
-        text = f"{seg}" if v is None else f"{seg}\n" + fmt.format(v)
         shade = colour[0] * 0.299 + colour[1] * 0.587 + colour[2] * 0.114
-        ax.text(rm * np.cos(tm), rm * np.sin(tm), text, ha="center", va="center", fontsize=6.5,
-                color="white" if shade < 0.5 else "black")
+        ink = "white" if shade < 0.5 else "black"
+        value = "-" if v is None else fmt.format(v)
+        if seg == 17:
+            r_value, r_number = 0.0, None
+        else:
+            r_value = r0 + (0.35 if numbers else 0.5) * (r1 - r0)
+            r_number = r0 + 0.75 * (r1 - r0)
+        if numbers:
+            if r_number is None:  # the apex: number above the value
+                value = f"{seg}\n{value}"
+            else:
+                ax.text(r_number * np.cos(tm), r_number * np.sin(tm), f"{seg}", ha="center", va="center",
+                        fontsize=fontsize - 1.5, color=ink, alpha=0.8)
+        ax.text(r_value * np.cos(tm), r_value * np.sin(tm), value, ha="center", va="center", fontsize=fontsize,
+                color=ink)
     ax.set_xlim(-1.05, 1.05)
     ax.set_ylim(-1.05, 1.05)
     ax.set_aspect("equal")

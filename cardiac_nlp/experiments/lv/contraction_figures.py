@@ -15,7 +15,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from ...reports.aha_bullseye import draw_bullseye
+from ...reports.bullseye import plot_bullseye
 from ...reports.figures import pyplot, save_figure
 from .data import DIRECTIONS
 
@@ -160,10 +160,12 @@ def plot_gamma_bullseyes(path, points: Sequence[int], gamma_segments: np.ndarray
         hi = max(hi, float(np.nanmax(truth_segments)))
     sm = None
     for i, k in enumerate(points):
-        sm = draw_bullseye(axes[0, i], gamma_segments[i], vmin=0.0, vmax=hi, fmt="{:.3f}", numbers=i == 0)
+        sm = plot_bullseye(axes[0, i], gamma_segments[i], vmin=0.0, vmax=hi, fmt="{:.3f}", numbers=i == 0,
+                           fontsize=6.0)
         axes[0, i].set_title(f"point {k}: fitted", fontsize=9)
         if truth_segments is not None:
-            draw_bullseye(axes[1, i], truth_segments[i], vmin=0.0, vmax=hi, fmt="{:.3f}", numbers=False)
+            plot_bullseye(axes[1, i], truth_segments[i], vmin=0.0, vmax=hi, fmt="{:.3f}", numbers=False,
+                          fontsize=6.0)
             axes[1, i].set_title(f"point {k}: true", fontsize=9)
     if sm is not None:
         fig.colorbar(sm, ax=axes.ravel().tolist(), shrink=0.8, label="segment mean of gamma")
