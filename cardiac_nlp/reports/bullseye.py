@@ -72,17 +72,15 @@ def plot_bullseye(ax, values, *, cmap: str = "viridis", vmin=None, vmax=None, la
         shade = colour[0] * 0.299 + colour[1] * 0.587 + colour[2] * 0.114
         ink = "white" if shade < 0.5 else "black"
         value = "-" if v is None else fmt.format(v)
-        if seg == 17:
-            r_value, r_number = 0.0, None
-        else:
-            r_value = r0 + (0.35 if numbers else 0.5) * (r1 - r0)
-            r_number = r0 + 0.75 * (r1 - r0)
+        if seg == 17:  # the apex: the number above the value
+            ax.text(0.0, 0.0, f"{seg}\n{value}" if numbers else value, ha="center", va="center",
+                    fontsize=fontsize, color=ink)
+            continue
         if numbers:
-            if r_number is None:  # the apex: number above the value
-                value = f"{seg}\n{value}"
-            else:
-                ax.text(r_number * np.cos(tm), r_number * np.sin(tm), f"{seg}", ha="center", va="center",
-                        fontsize=fontsize - 1.5, color=ink, alpha=0.8)
+            r_number = r0 + 0.75 * (r1 - r0)
+            ax.text(r_number * np.cos(tm), r_number * np.sin(tm), f"{seg}", ha="center", va="center",
+                    fontsize=fontsize - 1.5, color=ink, alpha=0.8)
+        r_value = r0 + (0.35 if numbers else 0.5) * (r1 - r0)
         ax.text(r_value * np.cos(tm), r_value * np.sin(tm), value, ha="center", va="center", fontsize=fontsize,
                 color=ink)
     ax.set_xlim(-1.05, 1.05)
