@@ -137,6 +137,23 @@ def test_fibres_feed_the_mechanics_problem(human_small):
     np.testing.assert_allclose(np.linalg.norm(pb.fibres[:, :3], axis=1), 1.0)
 
 
+
+def test_fibres_at_the_points_stay_in_the_wall_around_the_apex(human_small):
+    """Rule-based fibres turn by 360 degrees about the long axis at the apex, so vertex fibres of one apical cell
+    differ in sign; interpolated as directors they stay within the wall (plainly averaged they pointed up to
+    88 degrees out of it), and the whole field is unit and orthogonal to the sheet direction."""
+    from cardiac_nlp.materials import ConstitutiveModel, get_law
+    from cardiac_nlp.mechanics.problem import MechanicsProblem
+    fib = rule_based_fibres(human_small.mesh)
+    cells = human_small.mesh.cells
+    assert (np.einsum("cax,cbx->cab", fib[cells, 0], fib[cells, 0]) < 0).any(axis=(1, 2)).sum() > 20
+    model = ConstitutiveModel(get_law("ho-ti"), isochoric=True)
+    pb = MechanicsProblem(human_small.mesh, model, dict(a=1.0, b=5.0, a_f=1.0, b_f=5.0), fibres=fib)
+    frame, _ = analytic_frame(pb.cq.points.reshape(-1, 3), GEOMETRIES["human"])
+    out_of_wall = np.degrees(np.arcsin(np.abs(np.einsum("nx,nx->n", pb.fibres[:, :3], frame[:, 1]))))
+    assert out_of_wall.max() < 25.0 and np.median(out_of_wall) < 2.0
+
+
 # ------------------------------------------------------------------------------------------------ AHA
 @pytest.mark.parametrize("name", ["land2015", "human"])
 def test_aha_segments_have_sensible_volumes(name):

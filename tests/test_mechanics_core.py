@@ -246,6 +246,23 @@ def _one_tet(points):
     return TetMesh(np.asarray(points, float), np.array([[0, 1, 2, 3]]))
 
 
+
+def test_p1_directors_interpolate_sign_free_and_equal_plain_interpolation_otherwise():
+    mesh = box_mesh(2)
+    cq = CellQuadrature(mesh, np.zeros((mesh.n_cells, 10), int), degree=2)
+    rng = np.random.default_rng(3)
+    base = np.array([1.0, 0.2, 0.1]) / np.linalg.norm([1.0, 0.2, 0.1])
+    rows = base + 0.05 * rng.standard_normal((mesh.n_vertices, 3))
+    rows = (rows / np.linalg.norm(rows, axis=1)[:, None])[:, None, :]  # one director per vertex, all alike
+    np.testing.assert_array_equal(cq.p1_directors_at_points(rows), cq.p1_at_points(rows))
+    flipped = rows * np.where(np.arange(mesh.n_vertices) % 2, -1.0, 1.0)[:, None, None]
+    d = cq.p1_directors_at_points(flipped)[:, :, 0]
+    d /= np.linalg.norm(d, axis=-1, keepdims=True)
+    assert np.abs(d @ base).min() > 0.98  # the same line field as before the flips
+    plain = cq.p1_at_points(flipped)[:, :, 0]
+    assert np.linalg.norm(plain, axis=-1).min() < 0.5  # the plain average of +-d is short (arbitrary once normalised)
+
+
 def test_mesh_validation_rejects_inverted_and_degenerate_cells():
     good = [[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]]
     _one_tet(good).validate()

@@ -61,6 +61,27 @@ class CellQuadrature:
         """Values at points (nc, nq, ...) of a P1 field given at vertices (nv, ...)."""
         return np.einsum("qa,ca...->cq...", self.N1, vertex_values[self.cells])
 
+    def p1_directors_at_points(self, vertex_rows: np.ndarray) -> np.ndarray:
+        """Direction rows at points (nc, nq, k, 3) of a P1 field of k directors per vertex (nv, k, 3), not normalised.
+
+        A director d is the same direction as -d (a fibre, a sheet normal, a strain direction), so before the
+        linear interpolation each vertex's row is turned to agree in sign with the row of the cell's vertex
+        nearest to the point (largest P1 weight; the first such vertex at the centroid).  Plain interpolation of
+        rows that differ in sign within a cell -- around the apex of a ventricle, where rule-based directions
+        turn by 360 degrees about the long axis -- averages them to a short vector of arbitrary direction (on
+        the human LV, fibres up to 82 degrees out of the wall).  Where all rows of a cell agree in sign (every
+        pair at less than 90 degrees) the result is the plain interpolation, bit for bit.
+        """
+        out = self.p1_at_points(vertex_rows)
+        d = vertex_rows[self.cells]  # (nc, 4, k, 3)
+        ref = d[:, np.argmax(self.N1, axis=1)]  # (nc, nq, k, 3): the nearest vertex's rows
+        flip = np.einsum("cqkx,cakx->cqak", ref, d) < 0  # (nc, nq, 4, k)
+        mixed = np.flatnonzero(flip.any(axis=(1, 2, 3)))
+        if mixed.size:
+            sign = np.where(flip[mixed], -1.0, 1.0)
+            out[mixed] = np.einsum("qa,cqak,cakx->cqkx", self.N1, sign, d[mixed])
+        return out
+
 
 class FacetQuadrature:
     def __init__(self, mesh: TetMesh, facet_nodes: np.ndarray, facets: np.ndarray, degree: int = 4):

@@ -156,13 +156,14 @@ class CavityVolume:
 
 
 def _directions_at_points(directions, mesh, cq: CellQuadrature) -> np.ndarray:
-    """Unit direction rows (nc, nq, 3, 3) from (3,3), (nv,3,3), (nc,3,3) or (nc,nq,3,3) arrays."""
+    """Unit direction rows (nc, nq, 3, 3) from (3,3), (nv,3,3) (interpolated as directors), (nc,3,3) or (nc,nq,3,3)
+    arrays."""
     d = np.asarray(directions, float)
     nc, nq = cq.dx.shape
     if d.shape == (3, 3):
         d = np.broadcast_to(d, (nc, nq, 3, 3))
     elif d.shape == (mesh.n_vertices, 3, 3) and mesh.n_vertices != nc:
-        d = cq.p1_at_points(d)
+        d = cq.p1_directors_at_points(d)
     elif d.shape == (nc, 3, 3):
         d = np.broadcast_to(d[:, None], (nc, nq, 3, 3))
     elif d.shape != (nc, nq, 3, 3):

@@ -37,8 +37,9 @@ Inputs = dict[str, np.ndarray]
 def fibres_at_points(fibres, mesh: TetMesh, cq: CellQuadrature) -> np.ndarray:
     """Orthonormal (f, s, n) per quadrature point, (nc*nq, 9).
 
-    ``fibres``: None (axes x, y, z), (3, 3) constant rows f, s, n, (nv, 3, 3) vertex fields (interpolated and
-    re-orthonormalised), (nc, 3, 3) per cell, or (nc, nq, 3, 3) per point.
+    ``fibres``: None (axes x, y, z), (3, 3) constant rows f, s, n, (nv, 3, 3) vertex fields (interpolated as
+    directors, :meth:`~cardiac_nlp.fem.geometry.CellQuadrature.p1_directors_at_points`, and re-orthonormalised),
+    (nc, 3, 3) per cell, or (nc, nq, 3, 3) per point.
     """
     nc, nq = cq.dx.shape
     if fibres is None:
@@ -48,7 +49,7 @@ def fibres_at_points(fibres, mesh: TetMesh, cq: CellQuadrature) -> np.ndarray:
         if fibres.shape == (3, 3):
             fib = np.broadcast_to(fibres, (nc, nq, 3, 3))
         elif fibres.shape == (mesh.n_vertices, 3, 3) and mesh.n_vertices != nc:
-            fib = cq.p1_at_points(fibres)
+            fib = cq.p1_directors_at_points(fibres)
         elif fibres.shape == (nc, 3, 3):
             fib = np.broadcast_to(fibres[:, None], (nc, nq, 3, 3))
         elif fibres.shape == (nc, nq, 3, 3):
