@@ -213,6 +213,22 @@ def test_bridge_noise_model_weighs_each_point_by_its_variance(tiny_data, monkeyp
         ca.fit_point(model, meas, 3, ca.AssimilationSettings(), None, None, {}, {})
     assert seen["strain_variance"] == 1.0
 
+    # bridge-sequential: the strains less rho_k times the previous residual, weighed by the conditional variance
+    rho, cond = sw.strain_noise_prediction(meas.times, "bridge-sequential")
+    residual = np.linspace(-0.01, 0.02, 51)
+    residual[5] = np.nan  # a strain missing at point k - 1 leaves that entry of point k as measured
+    settings = ca.AssimilationSettings(strain_noise="bridge-sequential")
+    with pytest.raises(Built):
+        ca.fit_point(model, meas, 4, settings, None, None, {}, {}, residual)
+    expected = meas.strain_vector(4, model.segment_ids) - rho[4] * np.nan_to_num(residual)
+    np.testing.assert_allclose(seen["strains"], expected, rtol=0, atol=1e-15)
+    assert seen["strains"][5] == meas.strain_vector(4, model.segment_ids)[5]
+    assert seen["strain_variance"] == pytest.approx(cond[4], rel=1e-12) and cond[4] < v[4] / 2
+    with pytest.raises(Built):  # called on its own (a lambda sweep): the marginal variance, strains as measured
+        ca.fit_point(model, meas, 4, settings, None, None, {}, {})
+    assert seen["strain_variance"] == pytest.approx(v[4], rel=1e-12)
+    np.testing.assert_array_equal(seen["strains"], meas.strain_vector(4, model.segment_ids))
+
 
 # ------------------------------------------------------------------------------------------ CLI workflow
 def _run(argv, capsys):
@@ -252,11 +268,13 @@ def test_fit_contraction_recovers_clean_synthetic_data_and_resumes(tiny_data, tm
             "--quiet"]
     real = ca.fit_point
     calls = []
+    residuals = {}
 
     def interrupted(model, meas, k, *a, **kw):
         if k == 5 and not calls.count("resumed"):
             raise KeyboardInterrupt
         calls.append(k)
+        residuals[k] = a[5]  # measured minus model strains of point k - 1 (after a resume: from its checkpoint)
         return real(model, meas, k, *a, **kw)
 
     monkeypatch.setattr(ca, "fit_point", interrupted)
@@ -266,6 +284,7 @@ def test_fit_contraction_recovers_clean_synthetic_data_and_resumes(tiny_data, tm
     code, out, err = _run(args + ["--resume"], capsys)
     assert code == 0, err
     assert [c for c in calls if c != "resumed"] == [3, 4, 5, 6, 7]  # points 4, 5 came from the checkpoints
+    assert all(r.shape == (51,) and np.all(np.abs(r) < 0.02) for r in residuals.values())  # clean data
     r = json.loads(out)
     assert [p["point"] for p in r["points"]] == [4, 5, 6, 7, 8]
     # 62 vertices and 52 observations per point: gamma is recovered to 1 % (measured 0.0104), the displacement

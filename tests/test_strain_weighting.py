@@ -69,6 +69,35 @@ def test_bridge_variances_are_those_of_the_generated_noise():
     assert np.array_equal(sw.strain_noise_variances(times), np.ones(4))
 
 
+
+def test_sequential_prediction_is_the_regression_of_the_generated_noise_on_the_previous_point():
+    """rho_k and the conditional variance factor of the bridge against 3,995 generated noise histories: the
+    least-squares regression of e_k on e_(k-1) and the covariance of what it leaves, even and uneven times."""
+    from cardiac_nlp.experiments.lv.contraction_synthetic import strain_noise
+
+    S = sw.TABLE_3_1_COVARIANCE
+    rng = np.random.default_rng(5)
+    for times in (np.arange(1.0, 9.0), np.array([1.0, 1.5, 4.0, 6.0])):
+        rho, var = sw.strain_noise_prediction(times, "bridge-sequential")
+        v = sw.strain_noise_variances(times, "bridge-sequential")
+        assert rho[0] == 0.0 and var[0] == v[0] and np.all(var[1:] < v[1:])
+        W = np.concatenate([strain_noise(rng, times) for _ in range(235)], axis=1)  # (n_t, 3995, 3)
+        W = W - W.mean(axis=1, keepdims=True)
+        for k in range(1, times.size):
+            x, y = W[k - 1].reshape(-1), W[k].reshape(-1)
+            r = (x @ y) / (x @ x)
+            assert r == pytest.approx(rho[k], abs=0.03), k
+            left = W[k] - rho[k] * W[k - 1]
+            assert np.trace(np.cov(left.T)) == pytest.approx(var[k] * np.trace(S), rel=0.1), k
+    n = 8
+    rho, var = sw.strain_noise_prediction(np.arange(1.0, n + 1), "bridge-sequential")
+    assert np.allclose(rho[1:], [(n + 1 - k) / (n + 2 - k) for k in range(2, n + 1)], rtol=1e-12)
+    assert np.allclose(var[1:], rho[1:], rtol=1e-12)
+    for model in ("independent", "bridge"):
+        rho, var = sw.strain_noise_prediction(np.arange(1.0, n + 1), model)
+        assert not rho.any() and np.array_equal(var, sw.strain_noise_variances(np.arange(1.0, n + 1), model))
+
+
 def test_point_variance_scales_the_whitening_and_bad_times_are_refused():
     S = sw.TABLE_3_1_COVARIANCE
     measured = np.ones(6, bool)

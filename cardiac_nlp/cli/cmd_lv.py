@@ -591,9 +591,10 @@ def _register_fit_contraction(sub) -> None:
                    help="weighting of the strain misfit by the (c, r, l) noise covariance: identity (eq. 3.14, "
                         "default), table-3.1 (speckle-tracking drift, thesis Table 3.1) or CC,CR,CL,RR,RL,LL")
     m.add_argument("--strain-noise", default="independent",
-                   help="strain noise over the points: independent (default: each point weighed alike) or bridge "
+                   help="strain noise over the points: independent (default: each point weighed alike), bridge "
                         "(drift-corrected random walk: a point's strains weighed by 1 / its noise variance "
-                        "factor, largest mid-cycle; times counted from the reference frame)")
+                        "factor, largest mid-cycle; times counted from the reference frame) or bridge-sequential "
+                        "(the same, with the noise predicted from the previous point's residual subtracted)")
     m.add_argument("--hessian", default="gauss-newton", help="gauss-newton (default) or limited-memory (L-BFGS)")
     m.add_argument("--ipopt-option", action="append", metavar="KEY=VALUE", help="extra IPOPT option (repeatable)")
     s = p.add_argument_group("alpha / lambda selection (L-criterion)")

@@ -12,7 +12,8 @@
 
 The strain misfits of both stages are whitened by the noise covariance (``strain_covariance``) and, with
 ``strain_noise = "bridge"``, divided point by point by the variance factor of the drift-corrected random walk
-(:mod:`.strain_weighting`).
+(:mod:`.strain_weighting`); with ``"bridge-sequential"`` each contraction point's strains are also corrected by the
+noise that the previous point's residual predicts, and weighed by the variance that remains.
 
 Every finished stage is a checkpoint unit (``passive``, ``point-04``, ...) holding the fitted gamma and state,
 so an interrupted run resumes at the first unfinished point.  :func:`assimilate` returns an
@@ -35,7 +36,7 @@ from .contraction import (DEFAULT_ALPHA, DEFAULT_LAMBDA, GAMMA_MAX, MAX_GAMMA_IN
 from .contraction_errors import displacement_error, gamma_error, mean_misfits
 from .contraction_passive import PASSIVE_PARAMETERS, fit_passive
 from .data import LVMeasurements
-from .strain_weighting import strain_covariance, strain_noise_variances
+from .strain_weighting import strain_covariance, strain_noise_prediction, strain_noise_variances
 
 log = logging.getLogger(__name__)
 
@@ -76,8 +77,9 @@ class AssimilationSettings:
     #: weighting of the strain misfit: ``identity`` (eq. 3.14), ``table-3.1`` or the six entries CC, CR, CL,
     #: RR, RL, LL of the (c, r, l) noise covariance (:mod:`.strain_weighting`), in the passive and gamma fits
     strain_covariance: Any = "identity"
-    #: strain noise over the time points: ``independent`` (every point weighed alike) or ``bridge`` (the
-    #: drift-corrected random walk of speckle tracking: point k's misfit divided by its variance factor v_k)
+    #: strain noise over the time points: ``independent`` (every point weighed alike), ``bridge`` (the
+    #: drift-corrected random walk of speckle tracking: point k's misfit divided by its variance factor v_k) or
+    #: ``bridge-sequential`` (the same noise, predicted from the residual of point k - 1 and subtracted)
     strain_noise: str = "independent"
 
     def __post_init__(self):
@@ -207,17 +209,27 @@ def _passive_stage(model: ContractionModel, meas: LVMeasurements, settings: Assi
 
 
 def fit_point(model: ContractionModel, meas: LVMeasurements, k: int, settings: AssimilationSettings,
-              gamma0: np.ndarray, w_start: np.ndarray, start_inputs: Mapping, material: Mapping) -> PointFit:
-    """Fit gamma at point ``k`` from the field ``gamma0``, continuing the state from ``w_start``."""
+              gamma0: np.ndarray, w_start: np.ndarray, start_inputs: Mapping, material: Mapping,
+              previous_residual: np.ndarray | None = None) -> PointFit:
+    """Fit gamma at point ``k`` from the field ``gamma0``, continuing the state from ``w_start``.
+
+    ``previous_residual``: measured minus model strains of point k - 1; with ``strain_noise =
+    "bridge-sequential"`` point k's strains are corrected by the noise it predicts and weighed by the
+    conditional variance (:func:`~.strain_weighting.strain_noise_prediction`); without it, by the marginal one."""
+    strains = meas.strain_vector(k, model.segment_ids)
+    rho, conditional = strain_noise_prediction(meas.times, settings.strain_noise, source=meas.source)
+    variance = strain_noise_variances(meas.times, settings.strain_noise, source=meas.source)[k]
+    if previous_residual is not None and rho[k] != 0.0:
+        strains = strains - rho[k] * np.nan_to_num(np.asarray(previous_residual, float))
+        variance = conditional[k]
     problem = contraction_problem(model, pressure=float(meas.pressure_kPa[k]), volume_mL=float(meas.volume_mL[k]),
-                                  strains=meas.strain_vector(k, model.segment_ids), alpha=settings.alpha,
+                                  strains=strains, alpha=settings.alpha,
                                   lam=settings.lam, gamma_max=settings.gamma_max,
                                   representation=settings.representation, material=material,
                                   max_gamma_increment=settings.max_gamma_increment,
                                   max_pressure_increment=settings.max_pressure_increment,
                                   strain_covariance=settings.strain_covariance,
-                                  strain_variance=float(strain_noise_variances(meas.times, settings.strain_noise,
-                                                                               source=meas.source)[k]))
+                                  strain_variance=float(variance))
     rf = ContractionMisfit(problem, w_start=w_start, start_inputs=start_inputs)
     m0 = rf.controls.clip(problem.field_to_controls(gamma0))
     try:  # the state only: IPOPT's first point is m0 pushed into the bounds, where the adjoint is computed
@@ -257,6 +269,8 @@ def assimilate(model: ContractionModel, meas: LVMeasurements, settings: Assimila
     else:
         w_prev, start = pb.zero_state(), model.unloaded_inputs()
     gamma_prev = np.zeros(nv)
+    residual = (meas.strain_vector(settings.n_passive - 1, model.segment_ids) - model.strain.values(w_prev)
+                if passive_states else None)
     points: list[PointFit] = []
     for k in range(settings.n_passive, n_t):
         uid = f"point-{k + 1:02d}"
@@ -265,12 +279,13 @@ def assimilate(model: ContractionModel, meas: LVMeasurements, settings: Assimila
             pf = PointFit(k, rec["time"], rec["pressure"], np.asarray(rec["gamma"]), np.asarray(rec["state"]),
                           rec["parts"], rec["parts_initial"], rec["fit"])
         else:
-            pf = fit_point(model, meas, k, settings, gamma_prev, w_prev, start, material)
+            pf = fit_point(model, meas, k, settings, gamma_prev, w_prev, start, material, residual)
             if checkpoint is not None:
                 checkpoint.save(uid, {"time": pf.time, "pressure": pf.pressure, "gamma": pf.gamma, "state": pf.state,
                                       "parts": pf.parts, "parts_initial": pf.parts_initial, "fit": pf.fit})
         points.append(pf)
         gamma_prev, w_prev = pf.gamma, pf.state
+        residual = meas.strain_vector(k, model.segment_ids) - model.strain.values(pf.state)
         start = pb.with_inputs({"gamma": pf.gamma, "pressure:endo": [pf.pressure],
                                 **{k2: np.atleast_1d(v) for k2, v in material.items()}})
         if on_point:

@@ -32,6 +32,16 @@ largest mid-cycle (v = 2.2 at points 4 and 5 of the 8-point cycle) and smallest 
 1 and 8).  ``independent`` weighs every point's strains alike (v_k = 1, eq. 3.14); ``bridge`` divides point
 k's strain misfit by v_k, its maximum-likelihood weight when each point is fitted on its own.  Times count
 from the reference frame (t_0 = 0, strain zero), as ``lv synthetic`` writes them.
+
+The noise of neighbouring points is strongly correlated: for j <= k, Cov(e_j, e_k) = c_jk Sigma with
+c_jk = j - f_k j - f_j k + f_j f_k N, and the bridge is a Markov process, so given the noise of point k - 1 that
+of point k has mean rho_k e_(k-1), rho_k = c_(k-1,k) / v_(k-1), and covariance (v_k - c_(k-1,k)^2 / v_(k-1))
+Sigma -- equally spaced: rho_k = (N - k) / (N - k + 1) and the variance factor (N - k) / (N - k + 1) <= 1,
+against v_k up to 2.2 (:func:`strain_noise_prediction`).  ``bridge-sequential`` uses this in the sequential fit:
+point k's measured strains are corrected by rho_k times the residual of the fit of point k - 1 (measured minus
+model strains: the passive fit's at the first contraction point, where gamma = 0 cannot absorb the noise) and
+weighed by the conditional variance factor; the a, a_f fit of the atrial-systole points keeps the weights 1 / v_k
+of ``bridge``.  A previous point without a strain leaves that entry uncorrected.
 """
 from __future__ import annotations
 
@@ -51,7 +61,7 @@ NAMED_COVARIANCES = {"identity": np.eye(3), "table-3.1": TABLE_3_1_COVARIANCE}
 #: strain directions per segment, in the order of the observation vectors
 N_DIRECTIONS = 3
 #: models of the strain noise over the time points (module docstring)
-STRAIN_NOISE_MODELS = ("independent", "bridge")
+STRAIN_NOISE_MODELS = ("independent", "bridge", "bridge-sequential")
 
 
 def cycle_end(times: Sequence[float], t_reference: float = 0.0) -> float:
@@ -69,17 +79,41 @@ def strain_noise_variances(times: Sequence[float], model: str = "independent", t
     times = np.asarray(times, float)
     if model not in STRAIN_NOISE_MODELS:
         raise InputError(f"unknown strain noise model '{model}'", field="strain_noise",
-                         fix=f"use {' or '.join(STRAIN_NOISE_MODELS)}")
+                         fix=f"use {', '.join(STRAIN_NOISE_MODELS[:-1])} or {STRAIN_NOISE_MODELS[-1]}")
     if model == "independent":
         return np.ones(times.size)
     if times.size and (times[0] <= t_reference or np.any(np.diff(times) <= 0)):
         raise InputError(f"the bridge noise model needs increasing times after the reference frame t = "
                          f"{t_reference:g}, got {times[0]:g} first", field="time", source=source,
                          fix="count the times from the reference frame (e.g. 1, 2, ... for the points)")
-    n_steps = np.arange(1, times.size + 1, dtype=float)
-    total = times.size + 1.0
-    f = (times - t_reference) / (cycle_end(times, t_reference) - t_reference)
+    n_steps, f, total = _bridge_coordinates(times, t_reference)
     return n_steps - 2.0 * f * n_steps + f * f * total
+
+
+def _bridge_coordinates(times: np.ndarray, t_reference: float):
+    """(random-walk steps k at each point, drift fractions f_k, steps N to the closing of the cycle)."""
+    n_steps = np.arange(1, times.size + 1, dtype=float)
+    f = (times - t_reference) / (cycle_end(times, t_reference) - t_reference)
+    return n_steps, f, times.size + 1.0
+
+
+def strain_noise_prediction(times: Sequence[float], model: str = "independent", t_reference: float = 0.0, *,
+                            source: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(rho_k, variance factor) per time point for a sequential fit: the expected strain noise of point k is
+    rho_k times that of point k - 1, and what remains has covariance (variance factor) Sigma (module docstring).
+    ``bridge-sequential``: the conditional values of the bridge (rho_0 = 0: the reference frame has no noise);
+    the other models: rho = 0 and their :func:`strain_noise_variances`."""
+    v = strain_noise_variances(times, model, t_reference, source=source)
+    rho = np.zeros(v.size)
+    if model != "bridge-sequential" or v.size < 2:
+        return rho, v
+    k, f, total = _bridge_coordinates(np.asarray(times, float), t_reference)
+    j, fj, fk = k[:-1], f[:-1], f[1:]
+    c = j - fk * j - fj * k[1:] + fj * fk * total  # Cov(e_(k-1), e_k) / Sigma
+    rho[1:] = c / v[:-1]
+    out = v.copy()
+    out[1:] = v[1:] - c * c / v[:-1]
+    return rho, out
 
 
 def strain_covariance(spec) -> np.ndarray | None:
@@ -137,5 +171,6 @@ def strain_whitening(covariance: np.ndarray | None, measured: Sequence[bool],
     return sp.block_diag(blocks, format="csr")
 
 
-__all__ = ["strain_covariance", "strain_whitening", "strain_noise_variances", "cycle_end", "TABLE_3_1_COVARIANCE",
+__all__ = ["strain_covariance", "strain_whitening", "strain_noise_variances", "strain_noise_prediction", "cycle_end",
+           "TABLE_3_1_COVARIANCE",
            "NAMED_COVARIANCES", "STRAIN_NOISE_MODELS"]
