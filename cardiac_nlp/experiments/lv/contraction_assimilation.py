@@ -13,7 +13,9 @@
 The strain misfits of both stages are whitened by the noise covariance (``strain_covariance``) and, with
 ``strain_noise = "bridge"``, divided point by point by the variance factor of the drift-corrected random walk
 (:mod:`.strain_weighting`); with ``"bridge-sequential"`` each contraction point's strains are also corrected by the
-noise that the previous point's residual predicts, and weighed by the variance that remains.
+noise that the previous point's residual predicts, and weighed by the variance that remains; a point's
+misfits (``PointFit.parts``) are then those of the strains it was fitted to, and the strain curves and
+:func:`model_observations` compare the model with the measured ones.
 
 Every finished stage is a checkpoint unit (``passive``, ``point-04``, ...) holding the fitted gamma and state,
 so an interrupted run resumes at the first unfinished point.  :func:`assimilate` returns an
