@@ -138,21 +138,37 @@ def test_fibres_feed_the_mechanics_problem(human_small):
 
 
 
-def test_fibres_at_the_points_stay_in_the_wall_around_the_apex(human_small):
-    """Rule-based fibres turn by 360 degrees about the long axis at the apex, so vertex fibres of one apical cell
-    differ in sign; interpolated as directors they stay within the wall (plainly averaged they pointed up to
-    88 degrees out of it), and the whole field is unit and orthogonal to the sheet direction."""
-    from cardiac_nlp.materials import ConstitutiveModel, get_law
-    from cardiac_nlp.mechanics.problem import MechanicsProblem
-    fib = rule_based_fibres(human_small.mesh)
-    cells = human_small.mesh.cells
-    assert (np.einsum("cax,cbx->cab", fib[cells, 0], fib[cells, 0]) < 0).any(axis=(1, 2)).sum() > 20
-    model = ConstitutiveModel(get_law("ho-ti"), isochoric=True)
-    pb = MechanicsProblem(human_small.mesh, model, dict(a=1.0, b=5.0, a_f=1.0, b_f=5.0), fibres=fib)
-    frame, _ = analytic_frame(pb.cq.points.reshape(-1, 3), GEOMETRIES["human"])
-    out_of_wall = np.degrees(np.arcsin(np.abs(np.einsum("nx,nx->n", pb.fibres[:, :3], frame[:, 1]))))
-    assert out_of_wall.max() < 25.0 and np.median(out_of_wall) < 2.0
+def test_fibres_at_the_points_around_the_apex_and_across_a_one_layer_wall(human_small):
+    """Rule-based fibres turn by 360 degrees about the long axis at the apex, so vertex fibres of an apical cell
+    can be nearly opposite; interpolated as directors they leave the wall less than plainly averaged (the few
+    such points).  A turning field -- the 120 degree helix across the single layer of a coarse mesh -- keeps the
+    plain interpolation bit for bit."""
+    from cardiac_nlp.fem import CellQuadrature
+    from cardiac_nlp.mechanics.problem import fibres_at_points
+    from cardiac_nlp.mesh import TetMesh
 
+    def out_of_wall(mesh, fib, plain):
+        cq = CellQuadrature(mesh, np.zeros((mesh.n_cells, 10), int), degree=4)
+        if plain:
+            cq.p1_directors_at_points = cq.p1_at_points
+        f = fibres_at_points(fib, mesh, cq)[:, :3]
+        frame, _ = analytic_frame(cq.points.reshape(-1, 3), GEOMETRIES["human"])
+        return f, np.degrees(np.arcsin(np.clip(np.abs(np.einsum("nx,nx->n", f, frame[:, 1])), 0, 1)))
+
+    mesh = human_small.mesh
+    fib = rule_based_fibres(mesh)
+    _, directors = out_of_wall(mesh, fib, plain=False)
+    _, plain = out_of_wall(mesh, fib, plain=True)
+    assert np.median(directors) < 2.0 and directors.max() < plain.max() - 10
+    assert (directors > 30).sum() < (plain > 30).sum()
+    one_layer = prolate_ellipsoid("human", None, n_long=4, n_circ=8, n_trans=1).mesh
+    assert isinstance(one_layer, TetMesh)
+    fib1 = rule_based_fibres(one_layer)
+    cells = one_layer.cells  # endocardial and epicardial fibres of a cell 120 degrees apart: negative cosines
+    assert (np.einsum("cax,cbx->cab", fib1[cells, 0], fib1[cells, 0]) < 0).any(axis=(1, 2)).all()
+    f_dir, _ = out_of_wall(one_layer, fib1, plain=False)
+    f_plain, _ = out_of_wall(one_layer, fib1, plain=True)
+    np.testing.assert_array_equal(f_dir, f_plain)
 
 # ------------------------------------------------------------------------------------------------ AHA
 @pytest.mark.parametrize("name", ["land2015", "human"])

@@ -15,6 +15,13 @@ from .basis import p1_values, p2_gradients, p2_values
 from .quadrature import tet_rule, tri_rule
 
 
+#: vertex rows of a cell whose cosine is below minus this are the same director of opposite signs (more than 154
+#: degrees apart: their plain average is at most 0.22 long where they balance, of arbitrary direction); rows
+#: nearer each other are a turning field -- the 120 degree helix across one cell of a one-layer ventricle mesh --
+#: and are interpolated as they are
+DIRECTOR_FLIP_COSINE = 0.9
+
+
 class CellQuadrature:
     def __init__(self, mesh: TetMesh, cell_nodes: np.ndarray, degree: int = 4):
         xi, w = tet_rule(degree)
@@ -64,18 +71,21 @@ class CellQuadrature:
     def p1_directors_at_points(self, vertex_rows: np.ndarray) -> np.ndarray:
         """Direction rows at points (nc, nq, k, 3) of a P1 field of k directors per vertex (nv, k, 3), not normalised.
 
-        A director d is the same direction as -d (a fibre, a sheet normal, a strain direction), so before the
-        linear interpolation each vertex's row is turned to agree in sign with the row of the cell's vertex
-        nearest to the point (largest P1 weight; the first such vertex at the centroid).  Plain interpolation of
-        rows that differ in sign within a cell -- around the apex of a ventricle, where rule-based directions
-        turn by 360 degrees about the long axis -- averages them to a short vector of arbitrary direction (on
-        the human LV, fibres up to 82 degrees out of the wall).  Where all rows of a cell agree in sign (every
-        pair at less than 90 degrees) the result is the plain interpolation, bit for bit.
+        A director d is the same direction as -d (a fibre, a sheet normal, a strain direction).  Around the apex
+        of a ventricle rule-based directions turn by 360 degrees about the long axis, so rows of one cell can be
+        nearly opposite; their plain average is short and of arbitrary direction (on the generated human LVs it
+        put fibres up to 88 (small mesh) and 81 (medium) degrees out of the wall).  Before the linear
+        interpolation, every vertex row more than 154 degrees from the row of the cell's vertex nearest to the
+        point (largest P1 weight; cosine below -``DIRECTOR_FLIP_COSINE``) is turned round: then 75 and 52 degrees
+        at the worst point, 25 instead of 35 and 5 instead of 18 points beyond 30 degrees.  Rows less far apart
+        are taken as a turning field and interpolated as they are -- a one-layer mesh has the 120 degree helix
+        across every cell, and flipping at any negative cosine would turn its mid-wall fibres from
+        circumferential to longitudinal.  Cells without such rows get the plain interpolation, bit for bit.
         """
         out = self.p1_at_points(vertex_rows)
         d = vertex_rows[self.cells]  # (nc, 4, k, 3)
         ref = d[:, np.argmax(self.N1, axis=1)]  # (nc, nq, k, 3): the nearest vertex's rows
-        flip = np.einsum("cqkx,cakx->cqak", ref, d) < 0  # (nc, nq, 4, k)
+        flip = np.einsum("cqkx,cakx->cqak", ref, d) < -DIRECTOR_FLIP_COSINE  # (nc, nq, 4, k)
         mixed = np.flatnonzero(flip.any(axis=(1, 2, 3)))
         if mixed.size:
             sign = np.where(flip[mixed], -1.0, 1.0)
