@@ -23,11 +23,8 @@ returns ``None`` and callers use the numpy forms (same numbers up to round-off).
 from __future__ import annotations
 
 import ctypes
-import hashlib
 import logging
-import os
 import platform
-import subprocess
 
 import numpy as np
 
@@ -203,7 +200,7 @@ void scatter_add(i64 n, const int* pos, const double* vals, double* data) {
 }
 """
 
-_FLAGS = ["-O3", "-march=native", "-fopenmp", "-shared", "-fPIC"]
+_FLAGS = ["-O3", "-march=native", "-fopenmp"]
 _lib = None
 _tried = False
 
@@ -229,16 +226,8 @@ def _load():
         return _lib
     _tried = True
     try:
-        from ..materials.kernels import cache_dir
-        digest = hashlib.sha1((_SOURCE + " ".join(_FLAGS) + _cpu_signature()).encode()).hexdigest()[:16]
-        so = cache_dir() / f"th_native_{digest}.so"
-        if not so.exists():
-            c_file = so.with_suffix(".c")
-            c_file.write_text(_SOURCE)
-            tmp = so.with_suffix(f".{os.getpid()}.tmp")
-            subprocess.run([os.environ.get("CC", "gcc"), *_FLAGS, "-o", str(tmp), str(c_file)], check=True,
-                           capture_output=True)
-            os.replace(tmp, so)
+        from ..runtime.native_build import shared_library
+        so = shared_library(_SOURCE, "th_native", _FLAGS, key=_cpu_signature())
         lib = ctypes.CDLL(str(so))
         vp, i64 = ctypes.c_void_p, ctypes.c_longlong
         lib.th_tangent.restype = None

@@ -19,16 +19,15 @@ Kernels (inputs per point: F row-major (9), p, fibres f|s|n (9), fields (k)):
 """
 from __future__ import annotations
 
-import hashlib
 import logging
 import os
-import subprocess
 import tempfile
 from pathlib import Path
 
 import casadi as ca
 import numpy as np
 
+from ..runtime.native_build import shared_library
 from .constitutive import ConstitutiveModel
 
 log = logging.getLogger(__name__)
@@ -38,12 +37,6 @@ _CACHE: dict[str, "MaterialKernels"] = {}
 def _threads() -> int:
     """Threads for point kernels: ``$CARDIAC_NLP_THREADS`` or the number of cores."""
     return max(1, int(os.environ.get("CARDIAC_NLP_THREADS", os.cpu_count() or 1)))
-
-
-def cache_dir() -> Path:
-    d = Path(os.environ.get("CARDIAC_NLP_CACHE", Path.home() / ".cache" / "cardiac-nlp")) / "kernels"
-    d.mkdir(parents=True, exist_ok=True)
-    return d
 
 
 _BATCH_DRIVER = """
@@ -118,16 +111,7 @@ def _compile(functions: list[ca.Function], tag: str) -> _BatchLibrary | None:
             finally:
                 os.chdir(cwd)
             src = Path(tmp, f"k_{tag}.c").read_text() + "".join(_batch_driver(fn) for fn in functions)
-        digest = hashlib.sha1(src.encode()).hexdigest()[:16]
-        so = cache_dir() / f"{tag}_{digest}.so"
-        if not so.exists():
-            c_file = cache_dir() / f"{tag}_{digest}.c"
-            c_file.write_text(src)
-            tmp_so = so.with_suffix(f".{os.getpid()}.tmp")
-            cc = os.environ.get("CC", "gcc")
-            subprocess.run([cc, "-O2", "-fopenmp", "-shared", "-fPIC", "-o", str(tmp_so), str(c_file), "-lm"],
-                           check=True, capture_output=True)
-            os.replace(tmp_so, so)
+        so = shared_library(src, tag, ["-O2", "-fopenmp"], libraries=["-lm"])
         return _BatchLibrary(so, functions)
     except Exception as exc:  # no compiler, or no writable cache: fall back to the CasADi VM
         log.warning("kernel compilation failed (%s); using the CasADi virtual machine", exc)
