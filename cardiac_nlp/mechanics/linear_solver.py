@@ -77,7 +77,7 @@ class SuperLUFactorization(Factorization):
         return self._lu.solve(np.asarray(b, float), trans="T")
 
 
-class _MKLPardiso:
+class MKLPardiso:
     """MKL PARDISO called directly through ctypes on a fixed CSR pattern (0-based int32, no per-call copies).
 
     Phase 11 (ordering and symbolic factorisation) runs once per pattern; :meth:`factorize` runs the numeric
@@ -115,7 +115,7 @@ class _MKLPardiso:
         return cls._lib
 
     def __init__(self, indptr: np.ndarray, indices: np.ndarray, mtype: int, data: np.ndarray,
-                 single: bool = False):
+                 single: bool = False, settings: dict[int, int] | None = None):
         self.fn = self.library()
         self.mtype = mtype
         self.dtype = np.float32 if single else np.float64
@@ -132,6 +132,8 @@ class _MKLPardiso:
         ip[20] = 0  # symmetric indefinite: 1x1 diagonal pivots (Bunch-Kaufman after a perturbed pivot)
         ip[27] = 1 if single else 0  # single precision: values, factors, right-hand sides and solutions
         ip[34] = 1  # zero-based indices
+        for k, v in (settings or {}).items():  # the caller's iparm entries (0-based positions)
+            ip[k] = v
         self.iparm = ip
         self.perm = np.zeros(max(self.n, 1), dtype=np.int32)
         self.generation = 0
@@ -235,10 +237,10 @@ class _PatternHandle:
                     raise SolverError("the symmetric part needs a structurally symmetric matrix")
                 self.mirror = order[self.upper]
             indptr = np.concatenate([[0], np.cumsum(np.bincount(rows[upper], minlength=A.shape[0]))])
-            self.solver = _MKLPardiso(indptr, A.indices[self.upper], mtype, self.values(A), single)
+            self.solver = MKLPardiso(indptr, A.indices[self.upper], mtype, self.values(A), single)
         else:
             self.upper = None
-            self.solver = _MKLPardiso(A.indptr, A.indices, mtype, A.data, single)
+            self.solver = MKLPardiso(A.indptr, A.indices, mtype, A.data, single)
 
     def matches(self, A) -> bool:
         if _same_memory(A.indices, self.full_indices) and _same_memory(A.indptr, self.full_indptr):
