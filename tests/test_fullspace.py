@@ -125,7 +125,7 @@ def test_fibre_frame_rotation_of_the_active_strain_law():
 def test_lifted_full_space_model_is_a_concrete_model_with_the_expected_equalities():
     problem = _synthetic_problem("fe", "ho", HO_TRUE, modes=("FS", "NS"), gauss=2, quadrature_degree=2)
     model = problem.model
-    nlp = sfs.build_full_space(problem, HO_START, formulation="lifted")
+    nlp = sfs.build_full_space(problem, HO_START, formulation="lifted", initial_rtol=None)
     m = nlp.model
     assert isinstance(m, pyo.ConcreteModel)
     from pyomo.core.base.block import BlockData
@@ -159,7 +159,7 @@ def test_greybox_full_space_has_states_and_parameters_only(copies):
 
     problem = _synthetic_problem("fe", "ho", HO_TRUE, modes=("FS", "NS"), gauss=2, quadrature_degree=2)
     model = problem.model
-    nlp = sfs.build_full_space(problem, HO_START, parameter_copies=copies)
+    nlp = sfs.build_full_space(problem, HO_START, parameter_copies=copies, initial_rtol=None)
     pb, _ = model.problem("FS")
     n_states = 4
     copies_n = 8 * n_states if copies else 0
@@ -242,6 +242,18 @@ def test_fe_full_and_reduced_reach_the_same_optimum(fe_ti_fits):
     n_states = sum(problem.points[m][0].size for m in problem.modes)
     n_free = problem.model.problem("FS")[0].n_free
     assert full.counts["n_variables"] == 4 + n_states * (4 + n_free + 1)
+
+
+def test_block_elimination_and_whole_kkt_factorisation_reach_the_same_optimum(fe_ti_problem, fe_ti_fits):
+    full, _ = fe_ti_fits  # the default: every state eliminated through its own Jacobian
+    n_states = sum(fe_ti_problem.points[m][0].size for m in fe_ti_problem.modes)
+    assert full.counts["kkt_blocks"] == n_states and full.counts["kkt_coupling"] == 4
+    assert full.counts["kkt_block_factorizations"] > 0
+    assert full.counts["state_factorizations"] == full.counts["kkt_block_factorizations"] * n_states
+    whole = sfs.fit_full_space(fe_ti_problem, HO_START[:4], options={"tol": 1e-10}, kkt="whole")
+    assert whole.success and "kkt_blocks" not in whole.counts
+    assert _rel(full.x, whole.x) < 1e-6 and whole.iterations == full.iterations
+    assert abs(full.objective - whole.objective) <= 1e-8 * whole.objective
 
 
 @pytest.mark.parametrize("hessian", ["exact", "gauss-newton"])

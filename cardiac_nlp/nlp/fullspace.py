@@ -167,9 +167,13 @@ def control_fields(controls: Controls, control_vars: list) -> dict[str, list]:
     return {n: control_vars[controls.block(n)] for n in controls.names}
 
 
+#: IPOPT's KKT solvers of :func:`solve_full_space`
+KKT_SOLVERS = ("blocks", "whole")
+
+
 def solve_full_space(nlp: FullSpaceNLP, *, hessian: str = "exact", options: Mapping[str, Any] | None = None,
                      warm_start: FitResult | None = None, tee: bool = False, max_iter: int = 3000,
-                     history: bool = True, mumps_defaults: bool = True) -> FitResult:
+                     history: bool = True, mumps_defaults: bool = True, kkt: str = "blocks") -> FitResult:
     """Solve a :class:`FullSpaceNLP` with IPOPT through the Pyomo bridge.
 
     The primal start is the model's current values (the caller's forward solutions, or the previous
@@ -178,10 +182,16 @@ def solve_full_space(nlp: FullSpaceNLP, *, hessian: str = "exact", options: Mapp
     :data:`FULL_SPACE_IPOPT_DEFAULTS` and, for models with states and ``mumps_defaults``,
     :data:`FORMULATION_MUMPS_OPTIONS` of the states' formulation.  ``hessian``: ``exact`` (the Lagrangian's),
     ``gauss-newton`` (the objective's alone), ``hybrid`` (Gauss-Newton until the objective stagnates, then
-    exact) or ``limited-memory`` (:mod:`cardiac_nlp.nlp.pyomo_ipopt`).
+    exact) or ``limited-memory`` (:mod:`cardiac_nlp.nlp.pyomo_ipopt`).  ``kkt``: ``blocks`` solves IPOPT's
+    KKT systems by eliminating every state through its own Jacobian, the controls by their dense Schur
+    complement (:mod:`cardiac_nlp.nlp.block_kkt`; the whole matrix by MKL PARDISO where that structure is
+    absent, e.g. a single state); ``whole`` lets IPOPT factorise the whole matrix with MUMPS.  An
+    ``options`` entry ``linear_solver`` overrides both.
     """
     from .pyomo_ipopt import solve_pyomo
 
+    if kkt not in KKT_SOLVERS:
+        raise InputError(f"unknown KKT solver {kkt!r}", field="kkt", fix=f"use one of {', '.join(KKT_SOLVERS)}")
     started = time.perf_counter()
     merged = dict(FULL_SPACE_IPOPT_DEFAULTS)
     if mumps_defaults and nlp.states:
@@ -195,7 +205,7 @@ def solve_full_space(nlp: FullSpaceNLP, *, hessian: str = "exact", options: Mapp
     raw_warm = warm_start.raw if warm_start is not None else None
     with PauseGC():  # loading ~1e5 primal values and duals into Pyomo is GC-bound otherwise
         res = solve_pyomo(target, merged, hessian=hessian, tee=tee, max_iter=max_iter, history=history,
-                          warm_start=raw_warm)
+                          warm_start=raw_warm, coupling_variables=nlp.control_vars if kkt == "blocks" else None)
     nlp.bridge = res.nlp
     model_build = 0.0 if reused else nlp.build_s
     bridge_build = 0.0 if reused else res.nlp.build_seconds
@@ -211,6 +221,10 @@ def solve_full_space(nlp: FullSpaceNLP, *, hessian: str = "exact", options: Mapp
     counts = {**nlp.counts, **res.counts, **res.nlp.template_counts, "n_variables": res.nlp.n,
               "n_constraints": res.nlp.m, "build_s": model_build + bridge_build, "solve_s": res.ipopt_s,
               "pyomo_build_s": model_build, "bridge_build_s": bridge_build, "linear_solves": res.iterations + 1}
+    if "kkt_solves" in counts:  # block elimination: KKT factorisations and the state-sized ones they took
+        counts["linear_solves"] = counts["kkt_block_factorizations"] + counts["kkt_general_factorizations"]
+        counts["state_factorizations"] = (counts["kkt_block_factorizations"] * counts.get("kkt_blocks", 0)
+                                          + counts["kkt_general_factorizations"])
     return FitResult(params=controls.split(m), objective=float(res.objective), status=res.status,
                      message=res.status_msg, success=res.success, iterations=res.iterations,
                      evaluations=res.counts["objective"], gradient_evaluations=res.counts["gradient"],
@@ -222,4 +236,5 @@ def solve_full_space(nlp: FullSpaceNLP, *, hessian: str = "exact", options: Mapp
 
 __all__ = ["StateBuilder", "StateBlock", "LiftedStateBuilder", "LiftedStateBlock", "state_builder", "FORMULATIONS",
            "FORMULATION_MUMPS_OPTIONS",
-           "FullSpaceNLP", "new_model", "control_fields", "tally", "solve_full_space", "FULL_SPACE_IPOPT_DEFAULTS"]
+           "FullSpaceNLP", "new_model", "control_fields", "tally", "solve_full_space", "FULL_SPACE_IPOPT_DEFAULTS",
+           "KKT_SOLVERS"]

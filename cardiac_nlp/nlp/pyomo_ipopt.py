@@ -38,6 +38,7 @@ import numpy as np
 from pyomo.core.base.suffix import Suffix
 
 from cardiac_nlp.errors import InputError, SolverError
+from cardiac_nlp.nlp.block_kkt import BlockEliminationKKT, block_kkt_available
 from cardiac_nlp.nlp.ipopt_capi import IpoptCProblem
 from cardiac_nlp.nlp.pyomo_bridge import PyomoNLP
 
@@ -228,7 +229,7 @@ HESSIANS = ("exact", "gauss-newton", "hybrid", "limited-memory")
 def solve_pyomo(model, options: Mapping[str, Any] | None = None, *, hessian: str = "exact",
                 tee: bool = False, max_iter: int = 3000, history: bool = True,
                 warm_start: BridgeResult | Mapping[str, np.ndarray] | None = None,
-                load_solution: bool = True, jit: bool = False) -> BridgeResult:
+                load_solution: bool = True, jit: bool = False, coupling_variables=None) -> BridgeResult:
     """Solve a Pyomo model (or a prebuilt :class:`PyomoNLP`) with IPOPT (C interface, module docstring).
 
     Parameters
@@ -260,6 +261,12 @@ def solve_pyomo(model, options: Mapping[str, Any] | None = None, *, hessian: str
         is what a warm start needs).
     jit:
         build the ``PyomoNLP`` with CasADi-JIT-compiled kernels (ignored for a prebuilt one).
+    coupling_variables:
+        Pyomo variables that couple otherwise independent groups of variables and equality constraints
+        (the controls of a full-space fit with one group per load state): IPOPT's KKT systems are then
+        solved by eliminating each group through its own Jacobian (:mod:`cardiac_nlp.nlp.block_kkt`),
+        unless ``options`` names a ``linear_solver``.  Ignored for NLPs with inequalities or variables
+        fixed by equal bounds.
     """
     started = perf_counter()
     if hessian not in HESSIANS:
@@ -292,9 +299,18 @@ def solve_pyomo(model, options: Mapping[str, Any] | None = None, *, hessian: str
     for key, val in merged_options.items():
         problem.add_option(key, val)
 
+    kkt = _block_kkt(nlp, coupling_variables, merged_options)
+    if kkt is not None:
+        for key, val in kkt.ipopt_options().items():
+            problem.add_option(key, val)
+
     mult_g, z_l, z_u = _ipopt_multipliers(nlp, warm_start)
     solve_started = perf_counter()
-    x, info = problem.solve(nlp.x0, lagrange=mult_g, zl=z_l, zu=z_u)
+    if kkt is None:
+        x, info = problem.solve(nlp.x0, lagrange=mult_g, zl=z_l, zu=z_u)
+    else:
+        with kkt.active():
+            x, info = problem.solve(nlp.x0, lagrange=mult_g, zl=z_l, zu=z_u)
     ipopt_s = perf_counter() - solve_started
 
     s = nlp.objective_sign
@@ -313,6 +329,8 @@ def solve_pyomo(model, options: Mapping[str, Any] | None = None, *, hessian: str
     counts = dict(callbacks.counts)
     if isinstance(callbacks, _HybridHessianCallbacks):  # iteration of the switch to the exact Hessian
         counts["exact_hessian_from"] = -1 if callbacks.switched_at is None else callbacks.switched_at
+    if kkt is not None:
+        counts.update({f"kkt_{k}": v for k, v in kkt.counts.items()})
     return BridgeResult(
         status=status, status_msg=status_msg, success=status in SUCCESS_STATUSES,
         iterations=callbacks.iterations,
@@ -322,6 +340,21 @@ def solve_pyomo(model, options: Mapping[str, Any] | None = None, *, hessian: str
         x=np.asarray(x, dtype=float), constraint_values=np.asarray(info["g"], dtype=float),
         duals=duals, z_lower=z_lower, z_upper=z_upper,
         mult_g=np.asarray(info["mult_g"], dtype=float), nlp=nlp)
+
+
+def _block_kkt(nlp: PyomoNLP, coupling_variables, options: Mapping[str, Any]) -> BlockEliminationKKT | None:
+    """The block-elimination KKT solver for ``coupling_variables`` where it applies (:func:`solve_pyomo`)."""
+    if coupling_variables is None or "linear_solver" in options:
+        return None
+    if nlp.m and not np.array_equal(nlp.g_lower, nlp.g_upper):
+        return None
+    if np.any(nlp.x_lower == nlp.x_upper):
+        return None
+    if not block_kkt_available():
+        return None  # IPOPT's MUMPS on the whole matrix
+    index = {id(v): i for i, v in enumerate(nlp.pyomo_variables)}
+    coupling = sorted({index[id(v)] for v in coupling_variables if id(v) in index})
+    return BlockEliminationKKT(nlp.n, nlp.m, coupling)
 
 
 def _ipopt_bounds(bounds: np.ndarray) -> np.ndarray:

@@ -40,13 +40,15 @@ def misfit_mN(res: FitResult) -> float:
 
 
 def fit(problem: ShearFitProblem, params0, *, optimizer: str = "ipopt", space: str = "reduced",
-        hessian: str = "gauss-newton", options: Mapping | None = None, **reduced_options) -> FitResult:
+        hessian: str = "gauss-newton", options: Mapping | None = None, kkt: str = "blocks",
+        **reduced_options) -> FitResult:
     """Fit ``problem`` from ``params0`` with ``optimizer`` (``ipopt`` or ``slsqp``) in ``space``.
 
     ``hessian``: ``gauss-newton`` (reduced: the misfit's Gauss-Newton matrix; full space: the ``hybrid``
     Lagrangian Hessian, Gauss-Newton until the misfit stagnates and exact after -- 7 instead of 31 IPOPT
     iterations on the Dokos FE N = 2 fit, G = 10) or ``limited-memory`` (L-BFGS in both).  ``options`` go to the optimiser verbatim;
-    ``reduced_options`` (``scaling``, ``gradient``, ``fd_step``) to :func:`~cardiac_nlp.nlp.minimize.minimize`.
+    ``reduced_options`` (``scaling``, ``gradient``, ``fd_step``) to :func:`~cardiac_nlp.nlp.minimize.minimize`;
+    ``kkt`` (full space): IPOPT's KKT solver (:func:`~cardiac_nlp.nlp.fullspace.solve_full_space`).
     """
     m0 = problem.clip(problem.param_vector(params0))
     if space == "full":
@@ -55,7 +57,7 @@ def fit(problem: ShearFitProblem, params0, *, optimizer: str = "ipopt", space: s
         if optimizer != "ipopt":
             raise InputError("the full space is solved by IPOPT only", field="optimizer", fix="use --optimizer ipopt")
         return fit_full_space(problem, m0, hessian="limited-memory" if hessian == "limited-memory" else "hybrid",
-                              options=options)
+                              options=options, kkt=kkt)
     if space != "reduced":
         raise InputError(f"unknown space '{space}'", field="space", fix=f"use {' or '.join(SPACES)}")
     if optimizer == "ipopt":

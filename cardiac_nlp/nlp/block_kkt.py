@@ -1,0 +1,568 @@
+"""IPOPT's KKT systems solved by eliminating every load state through its own constraint Jacobian.
+
+A full-space fit couples K load states only through a few control variables m (the parameters): with the
+states' variables v_k (dofs, outputs, parameter copies) and constraints c_k (equilibrium, output and linking
+rows), the KKT matrix IPOPT factorises at every iteration is, after a permutation,
+
+    [ B_1            C_1 ]        B_k = [ H_k   J_k^T ]      C_k = [ H_km ]
+    [      ...       ... ]              [ J_k  -d_c I ]            [ J_km ]
+    [           B_K  C_K ]
+    [ C_1^T .. C_K^T  D  ]        D: the controls' Hessian rows (+ bound barrier and regularisation)
+
+with J_k = dc_k/dv_k square (a state's equilibrium, output and linking rows against its own variables).
+While IPOPT does not regularise the constraints (d_c = 0) and J_k is regular, B_k z = (f, g) is solved with
+two substitutions of one LU factorisation of J_k -- J_k x = g, J_k^T y = f - H_k x -- and the controls by
+the dense Schur complement S = D - sum_k C_k^T B_k^{-1} C_k.  By Haynsworth's inertia formula each B_k
+has exactly |c_k| negative eigenvalues, so the inertia IPOPT checks is sum_k |c_k| + (negative
+eigenvalues of S): S is the reduced Hessian, and its definiteness is what IPOPT's inertia correction needs.
+The work per factorisation is K sparse LU factorisations of state size (what a reduced-space Newton step
+factorises) instead of one factorisation of the whole indefinite system, whose fill couples each state's
+two halves; memory is the K state-sized factors.
+
+The blocks are found from the matrix: removing the control rows and columns, the connected components of
+the rest are the states.  Components that are not square (as many variables as constraints) join the
+dense coupling block.  Whenever the structure does not allow the elimination -- a regularised constraint
+block (d_c > 0, after IPOPT found the Jacobian singular), or a dense block above :data:`MAX_COUPLING` --
+the whole matrix is factorised by MKL PARDISO (symmetric indefinite, Bunch-Kaufman pivots, matching),
+which reports the inertia itself.
+
+IPOPT loads linear solvers with the pardiso-project interface from a shared library (``linear_solver =
+pardiso``, ``pardisolib``).  :func:`entry_library` compiles a small C library with that interface whose
+functions forward every call (analysis, factorisation, solve, release) to the Python
+:class:`BlockEliminationKKT` registered for the running solve (:meth:`BlockEliminationKKT.active`).
+"""
+from __future__ import annotations
+
+import ctypes
+import logging
+import threading
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+import scipy.linalg
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components, maximum_bipartite_matching
+
+from ..errors import SolverError
+from ..mechanics.linear_solver import MKLPardiso
+
+log = logging.getLogger(__name__)
+
+#: largest dense coupling block (controls plus non-square components) factorised by eigendecomposition
+MAX_COUPLING = 2000
+
+#: PARDISO error codes returned to IPOPT
+_OK, _SINGULAR, _FAILED = 0, -4, -1
+
+_ENTRY_SOURCE = r"""
+/* The pardiso-project entry points IPOPT loads (pardisoinit, pardiso, pardiso_ipopt_newinterface), each
+   call forwarded to one registered callback: (phase, n, a, ia, ja, nrhs, b, iparm, pt) -> error code. */
+typedef int (*kkt_callback)(int, int, const double*, const int*, const int*, int, double*, int*, void**);
+static kkt_callback callback = 0;
+
+void kkt_set_callback(kkt_callback f) { callback = f; }
+
+void pardiso_ipopt_newinterface(void) {}
+
+void pardisoinit(void* pt, const int* mtype, const int* solver, int* iparm, double* dparm, int* error) {
+  (void) pt; (void) mtype; (void) solver; (void) dparm;
+  for (int i = 0; i < 64; ++i) iparm[i] = 0;
+  *error = callback ? 0 : -10;
+}
+
+void pardiso(void** pt, const int* maxfct, const int* mnum, const int* mtype, const int* phase, const int* n,
+             const double* a, const int* ia, const int* ja, const int* perm, const int* nrhs, int* iparm,
+             const int* msglvl, double* b, double* x, int* error, double* dparm) {
+  (void) maxfct; (void) mnum; (void) mtype; (void) perm; (void) msglvl; (void) x; (void) dparm;
+  *error = callback ? callback(*phase, *n, a, ia, ja, *nrhs, b, iparm, pt) : -10;
+}
+"""
+
+_CALLBACK = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_int, ctypes.c_int, ctypes.POINTER(ctypes.c_double),
+                             ctypes.POINTER(ctypes.c_int), ctypes.POINTER(ctypes.c_int), ctypes.c_int,
+                             ctypes.POINTER(ctypes.c_double), ctypes.POINTER(ctypes.c_int),
+                             ctypes.POINTER(ctypes.c_void_p))
+_entry: tuple[Path, ctypes.CDLL] | None = None
+_lock = threading.Lock()
+
+
+def entry_library() -> Path:
+    """The compiled pardiso-interface library (IPOPT's ``pardisolib``), built once into the kernel cache."""
+    global _entry
+    if _entry is None:
+        from ..runtime.native_build import shared_library
+        path = shared_library(_ENTRY_SOURCE, "ipopt_block_kkt", ["-O2"])
+        lib = ctypes.CDLL(str(path))
+        lib.kkt_set_callback.argtypes = [_CALLBACK]
+        lib.kkt_set_callback.restype = None
+        _entry = (path, lib)
+    return _entry[0]
+
+
+def block_kkt_available() -> bool:
+    """Whether MKL PARDISO (pypardiso's MKL) and a C compiler for :func:`entry_library` are at hand."""
+    try:
+        MKLPardiso.library()
+        entry_library()
+    except Exception as exc:  # no MKL on this platform, or no compiler / writable cache
+        log.warning("block-elimination KKT solver unavailable (%s); IPOPT factorises the whole matrix", exc)
+        return False
+    return True
+
+
+class _Unstructured(Exception):
+    """The matrix does not have the block structure the elimination needs."""
+
+
+class _JacobianFactor:
+    """A factorisation of one state's square constraint Jacobian J (CSR pattern, positions in IPOPT's values).
+
+    The block-triangular structure of J (a perfect matching, then the strongly connected components of the
+    matched graph) separates its largest irreducible block -- the equilibrium rows against the dofs -- from
+    the few rows and columns of outputs and parameter copies, which J couples only one way.  The core J_CC
+    is factorised sparse: LDL^T (1x1 pivots) where it is symmetric in the order of its rows and columns, as
+    the tangent of a hyperelastic energy is, LU otherwise; the rest enters through the small dense
+    Schur complement Z = J_RR - J_RC J_CC^{-1} J_CR.
+    """
+
+    MAX_REST = 64
+
+    def __init__(self, indptr, indices, pos, size):
+        self.size = size
+        self.pos = pos
+        pattern = sp.csr_matrix((np.ones(len(indices)), indices, indptr), shape=(size, size))
+        match = maximum_bipartite_matching(pattern, perm_type="column")
+        core_rows = np.arange(size)
+        if np.all(match >= 0):
+            _, comp = connected_components(pattern[:, match], directed=True, connection="strong")
+            biggest = np.bincount(comp).argmax()
+            if size - np.count_nonzero(comp == biggest) <= self.MAX_REST:
+                core_rows = np.flatnonzero(comp == biggest)
+        self.rc = core_rows
+        self.cc = np.sort(match[core_rows]) if len(core_rows) < size else core_rows
+        self.rr = np.setdiff1d(np.arange(size), self.rc)
+        self.cr = np.setdiff1d(np.arange(size), self.cc)
+        where = sp.csr_matrix((np.arange(1, len(indices) + 1, dtype=np.float64), indices, indptr),
+                              shape=(size, size))
+        core = where[self.rc][:, self.cc].tocsr()
+        core.sort_indices()
+        self.core_indptr, self.core_indices = core.indptr.astype(np.int32), core.indices.astype(np.int32)
+        self.core_pos = core.data.astype(np.int64) - 1
+        self.symmetric = self._symmetric_pattern(core)
+        self.dense = {name: self._dense_positions(where, r, c) for name, (r, c) in
+                      {"CR": (self.rc, self.cr), "RC": (self.rr, self.cc), "RR": (self.rr, self.cr)}.items()}
+        self.solver: MKLPardiso | None = None
+
+    def _symmetric_pattern(self, core) -> bool:
+        rows = np.repeat(np.arange(core.shape[0]), np.diff(core.indptr))
+        t = core.T.tocsr()
+        t.sort_indices()
+        if not (np.array_equal(t.indptr, core.indptr) and np.array_equal(t.indices, core.indices)):
+            return False
+        order = np.lexsort((rows, core.indices))  # the entries in the CSR order of the transpose
+        self.mirror = order
+        upper = core.indices >= rows
+        self.upper = np.flatnonzero(upper)
+        self.upper_indptr = np.concatenate([[0], np.cumsum(np.bincount(rows[upper], minlength=core.shape[0]))])
+        return True
+
+    @staticmethod
+    def _dense_positions(where, r, c):
+        sub = where[r][:, c].tocoo()
+        return sub.row * len(c) + sub.col, sub.data.astype(np.int64) - 1, (len(r), len(c))
+
+    def _dense(self, data, name) -> np.ndarray:
+        flat, pos, shape = self.dense[name]
+        out = np.zeros(shape[0] * shape[1])
+        out[flat] = data[pos]
+        return out.reshape(shape)
+
+    def factorize(self, a: np.ndarray, g: np.ndarray) -> np.ndarray | None:
+        """Factorise J at IPOPT's values ``a`` and return J^{-1} g (None if J is numerically singular).
+
+        The core solve for the Schur complement Z of the rest shares one call with ``g``; its transposed
+        counterpart shares the first :meth:`solve_transpose` call.
+        """
+        data = a[self.pos]
+        core = data[self.core_pos]
+        if self.symmetric and np.any(np.abs(core - core[self.mirror]) > 1e-12 * np.abs(core).max()):
+            self.symmetric, self.solver = False, None  # not a symmetric core after all: LU from here on
+        if self.symmetric:
+            values = core[self.upper]
+            if self.solver is None:
+                self.solver = MKLPardiso(self.upper_indptr, self.core_indices[self.upper], -2, values)
+        else:
+            values = core
+            if self.solver is None:
+                self.solver = MKLPardiso(self.core_indptr, self.core_indices, 11, values)
+        self.solver.factorize(values)
+        if self.solver.iparm[13] > 0:
+            return None
+        self.Wt = None
+        if not len(self.rr):
+            return self.solve(g)
+        self.JCR, self.JRC = self._dense(data, "CR"), self._dense(data, "RC")
+        nr = len(self.rr)
+        both = self._core(np.hstack([self.JCR, g[self.rc].reshape(len(self.rc), -1)]))
+        self.W = both[:, :nr]
+        Z = self._dense(data, "RR") - self.JRC @ self.W
+        self.Z = scipy.linalg.lu_factor(Z, check_finite=False)
+        d = np.abs(np.diag(self.Z[0]))
+        if d.min() <= 1e-14 * max(d.max(), 1e-300):
+            return None
+        return self._combine(g, both[:, nr:].reshape(g[self.rc].shape))
+
+    def _core(self, b, transpose=False):
+        """J_CC^{-1} b (or J_CC^{-T} b), solving for the nonzero columns of b only: the parameter copies'
+        coupling columns are zero on the equilibrium rows, and only the force output's rest row depends on
+        the dofs."""
+        transpose = transpose and not self.symmetric
+        if b.ndim == 1:
+            return self.solver.solve(b, transpose=transpose) if b.any() else np.zeros_like(b)
+        live = np.flatnonzero(b.any(axis=0))
+        if len(live) == b.shape[1]:
+            return self.solver.solve(b, transpose=transpose)
+        out = np.zeros_like(b)
+        if len(live):
+            out[:, live] = self.solver.solve(b[:, live], transpose=transpose).reshape(len(b), len(live))
+        return out
+
+    def _combine(self, g, u):
+        """x from u = J_CC^{-1} g_C (the rest by the Schur complement)."""
+        x = np.empty_like(g)
+        if len(self.rr):
+            xr = scipy.linalg.lu_solve(self.Z, g[self.rr] - self.JRC @ u, check_finite=False)
+            u = u - self.W @ xr
+            x[self.cr] = xr
+        x[self.cc] = u
+        return x
+
+    def solve(self, g: np.ndarray) -> np.ndarray:
+        """x with J x = g (g by constraint, x by variable; vectors or columns)."""
+        return self._combine(g, self._core(g[self.rc]))
+
+    def solve_transpose(self, f: np.ndarray) -> np.ndarray:
+        """y with J^T y = f (f by variable, y by constraint)."""
+        y = np.empty_like(f)
+        if not len(self.rr):
+            y[self.rc] = self._core(f[self.cc], transpose=True)
+            return y
+        fc = f[self.cc]
+        if self.Wt is None:
+            nr = len(self.rr)
+            both = self._core(np.hstack([self.JRC.T, fc.reshape(len(self.cc), -1)]), transpose=True)
+            self.Wt, v = both[:, :nr], both[:, nr:].reshape(fc.shape)
+        else:
+            v = self._core(fc, transpose=True)
+        yr = scipy.linalg.lu_solve(self.Z, f[self.cr] - self.JCR.T @ v, trans=1, check_finite=False)
+        y[self.rr] = yr
+        y[self.rc] = v - self.Wt @ yr
+        return y
+
+
+class _StateBlock:
+    """One state's rows of the KKT matrix: J_k (:class:`_JacobianFactor`), H_k, H_km, J_km."""
+
+    def __init__(self, var_nodes, con_nodes, J, H, Hm, Jm, n_global):
+        self.var_nodes, self.con_nodes = var_nodes, con_nodes
+        nv = len(var_nodes)
+        self.J = _JacobianFactor(*J, nv)
+        self.H = sp.csr_matrix((np.zeros(len(H[2])), H[1], H[0]), shape=(nv, nv))
+        self.H_pos = H[2]
+        self.Hm_flat, self.Hm_pos = Hm  # flat index into (nv, n_global), position in a
+        self.Jm_flat, self.Jm_pos = Jm
+        self.n_global = n_global
+        self.X = self.Y = None  # B_k^{-1} C_k, variable and constraint halves
+
+    def coupling(self, a: np.ndarray, rows: int, flat, pos) -> np.ndarray:
+        C = np.zeros(rows * self.n_global)
+        C[flat] = a[pos]
+        return C.reshape(rows, self.n_global)
+
+    def factorize(self, a: np.ndarray) -> bool:
+        nv, nc = len(self.var_nodes), len(self.con_nodes)
+        self.Hm = self.coupling(a, nv, self.Hm_flat, self.Hm_pos)
+        self.Jm = self.coupling(a, nc, self.Jm_flat, self.Jm_pos)
+        X = self.J.factorize(a, self.Jm)
+        if X is None:
+            return False
+        self.H.data[:] = a[self.H_pos]
+        if self.n_global:
+            self.X, self.Y = X, self.J.solve_transpose(self.Hm - self.H @ X)
+        return True
+
+    def substitute(self, f: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """B_k^{-1} (f, g) with d_c = 0: J x = g, J^T y = f - H x."""
+        x = self.J.solve(g)
+        y = self.J.solve_transpose(f - self.H @ x)
+        return x, y
+
+    def schur_part(self) -> np.ndarray:
+        return self.Hm.T @ self.X + self.Jm.T @ self.Y
+
+
+class _System:
+    """One sparsity pattern of IPOPT's augmented system (one IPOPT linear-solver instance)."""
+
+    def __init__(self, owner: "BlockEliminationKKT", n: int, ia: np.ndarray, ja: np.ndarray):
+        self.n = n
+        self.indptr = (ia - 1).astype(np.int32)  # IPOPT passes the upper triangle in 1-based CSR
+        self.indices = (ja - 1).astype(np.int32)
+        self.general: MKLPardiso | None = None
+        self.mode = "blocks"
+        self.counts = owner.counts
+        try:
+            self._analyse(owner)
+        except _Unstructured as why:
+            self.mode = "general"
+            owner.counts["unstructured"] = str(why)
+
+    # ------------------------------------------------------------------------------------------ analysis
+    def _analyse(self, owner: "BlockEliminationKKT") -> None:
+        # int32 positions and few full-length temporaries: the matrix has millions of entries
+        n, n_x = self.n, owner.n_variables
+        if n != n_x + owner.n_constraints:
+            raise _Unstructured(f"augmented system of size {n}, expected {n_x} + {owner.n_constraints}")
+        rows = np.repeat(np.arange(n, dtype=np.int32), np.diff(self.indptr))
+        cols = self.indices
+        is_var = np.arange(n) < n_x
+        is_global = np.zeros(n, bool)
+        is_global[owner.global_variables] = True
+        keep = ~(is_global[rows] | is_global[cols]) & (rows != cols)
+        graph = sp.csr_matrix((np.ones(int(keep.sum()), bool), (rows[keep], cols[keep])), shape=(n, n))
+        del keep
+        n_comp, label = connected_components(graph, directed=False)
+        del graph
+        local = ~is_global
+        nv = np.bincount(label[local & is_var], minlength=n_comp)
+        nc = np.bincount(label[local & ~is_var], minlength=n_comp)
+        square = (nv == nc) & (nv > 0)
+        is_global |= ~square[label]
+        if is_global.sum() > MAX_COUPLING:
+            raise _Unstructured(f"{int(is_global.sum())} coupling rows (more than {MAX_COUPLING})")
+        self.global_nodes = np.flatnonzero(is_global)
+        g = len(self.global_nodes)
+        gidx = np.full(n, -1, np.int32)
+        gidx[self.global_nodes] = np.arange(g)
+        used, block_of = np.unique(label[~is_global], return_inverse=True)
+        n_blocks = len(used)
+        if n_blocks < 2:
+            raise _Unstructured(f"{n_blocks} state block: nothing to decouple")
+        block = np.full(n, -1, np.int32)
+        block[~is_global] = block_of
+        # local position of each node among its block's variables (or constraints), in node order
+        key = np.where(is_global, -1, 2 * block.astype(np.int64) + (~is_var))
+        order = np.argsort(key, kind="stable")
+        order = order[key[order] >= 0]
+        starts = np.searchsorted(key[order], np.arange(2 * n_blocks))
+        loc = np.full(n, -1, np.int32)
+        loc[order] = np.arange(len(order)) - starts[key[order]]
+        groups = np.split(order, starts[1:])
+        var_nodes, con_nodes = groups[0::2], groups[1::2]
+
+        kind = is_global[rows].astype(np.int8) * 2 + is_global[cols]  # 0: in a block, 1/2: one end global, 3: D
+        del rows
+
+        def entries(mask):
+            pos = np.flatnonzero(mask).astype(np.int32)
+            return pos, np.repeat(np.arange(n, dtype=np.int32), np.diff(self.indptr))[pos], cols[pos]
+
+        def by_block(b_of, *arrays):
+            srt = np.argsort(b_of, kind="stable")
+            cuts = np.searchsorted(b_of[srt], np.arange(1, n_blocks))
+            return [np.split(arr[srt], cuts) for arr in arrays]
+
+        inner = kind == 0
+        pos, r, c = entries(inner & ~is_var[cols])  # upper triangle: a constraint column, variable or constraint row
+        cc = ~is_var[r]
+        if np.any(r[cc] != c[cc]):
+            raise _Unstructured("off-diagonal entries between constraints")
+        self.cc_pos = pos[cc]
+        pos, r, c = pos[~cc], r[~cc], c[~cc]  # J entries: row c (constraint), column r (variable)
+        Jr, Jc, Jp = by_block(block[c], loc[c], loc[r], pos)
+        pos, r, c = entries(inner & is_var[cols])  # H entries (both variables)
+        del inner
+        off = r != c
+        Hr, Hc, Hp = by_block(np.concatenate([block[r], block[r[off]]]), np.concatenate([loc[r], loc[c[off]]]),
+                              np.concatenate([loc[c], loc[r[off]]]), np.concatenate([pos, pos[off]]))
+        pos, r, c = entries((kind == 1) | (kind == 2))
+        other = np.where(is_global[r], c, r)
+        gnode = np.where(is_global[r], r, c)
+        to_var = is_var[other]
+        ov, oc = other[to_var], other[~to_var]
+        Mvr, Mvg, Mvp = by_block(block[ov], loc[ov], gidx[gnode[to_var]], pos[to_var])
+        Mcr, Mcg, Mcp = by_block(block[oc], loc[oc], gidx[gnode[~to_var]], pos[~to_var])
+        pos, r, c = entries(kind == 3)  # both global: the dense block D
+        self.D_rows, self.D_cols, self.D_pos = gidx[r], gidx[c], pos
+        del kind
+        self.blocks = []
+        for b in range(n_blocks):
+            size = len(var_nodes[b])
+            J = _csr_positions(Jr[b], Jc[b], Jp[b], size)
+            H = _csr_positions(Hr[b], Hc[b], Hp[b], size)
+            self.blocks.append(_StateBlock(var_nodes[b], con_nodes[b], J, H, (Mvr[b] * g + Mvg[b], Mvp[b]),
+                                           (Mcr[b] * g + Mcg[b], Mcp[b]), g))
+        self.n_negative_blocks = int(sum(len(c) for c in con_nodes))
+        self.counts["blocks"] = n_blocks
+        self.counts["coupling"] = g
+
+    # ------------------------------------------------------------------------------------- factorisation
+    def factorize(self, a: np.ndarray) -> tuple[int, int]:
+        """(error code, negative eigenvalues) of the matrix with values ``a``."""
+        if self.mode == "blocks" and not np.any(a[self.cc_pos]):
+            self.counts["block_factorizations"] += 1
+            g = len(self.global_nodes)
+            S = np.zeros((g, g))
+            S[self.D_rows, self.D_cols] = a[self.D_pos]
+            S[self.D_cols, self.D_rows] = a[self.D_pos]
+            for blk in self.blocks:
+                if not blk.factorize(a):
+                    return _SINGULAR, 0
+                if g:
+                    S -= blk.schur_part()
+            S = 0.5 * (S + S.T)
+            w, V = np.linalg.eigh(S) if g else (np.zeros(0), np.zeros((0, 0)))
+            scale = max(1.0, float(np.abs(w).max())) if g else 1.0
+            if np.any(np.abs(w) <= 1e-14 * scale):
+                return _SINGULAR, 0
+            self.schur = (w, V)
+            self.use_general = False
+            self.counts["symmetric_cores"] = sum(blk.J.symmetric for blk in self.blocks)
+            return _OK, self.n_negative_blocks + int((w < 0).sum())
+        self.counts["general_factorizations"] += 1
+        if self.general is None:
+            # symmetric indefinite: Bunch-Kaufman pivots with scaling and weighted matching (saddle points)
+            self.general = MKLPardiso(self.indptr, self.indices, -2, a, settings={10: 1, 12: 1, 20: 1})
+        self.general.factorize(a)
+        self.use_general = True
+        if self.general.iparm[13] > 0:
+            return _SINGULAR, 0
+        return _OK, int(self.general.iparm[22])
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        """Solutions for the right-hand sides in the columns of ``b`` (n, nrhs)."""
+        if self.use_general:
+            return self.general.solve(b)
+        g = len(self.global_nodes)
+        out = np.empty_like(b)
+        rhs_g = b[self.global_nodes].copy()
+        parts = []
+        for blk in self.blocks:
+            x, y = blk.substitute(b[blk.var_nodes], b[blk.con_nodes])
+            parts.append((x, y))
+            if g:
+                rhs_g -= blk.Hm.T @ x + blk.Jm.T @ y
+        w, V = self.schur
+        z = V @ ((V.T @ rhs_g) / w[:, None]) if g else rhs_g
+        out[self.global_nodes] = z
+        for blk, (x, y) in zip(self.blocks, parts):
+            if g:
+                x -= blk.X @ z
+                y -= blk.Y @ z
+            out[blk.var_nodes] = x
+            out[blk.con_nodes] = y
+        return out
+
+
+def _release_free_memory() -> None:
+    """Return the analysis's freed temporaries to the system (glibc keeps them in its heap otherwise)."""
+    try:
+        ctypes.CDLL(None).malloc_trim(0)
+    except (OSError, AttributeError):  # not glibc
+        pass
+
+
+def _csr_positions(r, c, pos, size) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(indptr, indices, positions in a) of the CSR matrix with entries a[pos] at (r, c)."""
+    A = sp.csr_matrix((pos.astype(np.float64) + 1.0, (r, c)), shape=(size, size))
+    A.sum_duplicates()
+    return A.indptr.astype(np.int32), A.indices.astype(np.int32), A.data.astype(np.int64) - 1
+
+
+class BlockEliminationKKT:
+    """The KKT solver of one IPOPT solve (module docstring).
+
+    ``n_variables``/``n_constraints``: the NLP's sizes (all constraints equalities, no fixed variables);
+    ``global_variables``: the indices of the coupling variables (the controls) among the NLP's variables.
+    ``counts`` tallies blocks, factorisations of each kind and seconds.
+    """
+
+    def __init__(self, n_variables: int, n_constraints: int, global_variables):
+        self.n_variables = int(n_variables)
+        self.n_constraints = int(n_constraints)
+        self.global_variables = np.asarray(global_variables, dtype=np.int64)
+        self.systems: dict[int, _System] = {}
+        self.counts = {"block_factorizations": 0, "general_factorizations": 0, "solves": 0}
+        self.error: BaseException | None = None
+        self._callback = _CALLBACK(self._dispatch)
+
+    def ipopt_options(self) -> dict[str, str]:
+        return {"linear_solver": "pardiso", "pardisolib": str(entry_library())}
+
+    @contextmanager
+    def active(self):
+        """Route the pardiso-interface calls to this solver while IPOPT runs (one solve at a time)."""
+        entry_library()
+        with _lock:
+            _entry[1].kkt_set_callback(self._callback)
+            try:
+                yield self
+            finally:
+                _entry[1].kkt_set_callback(_CALLBACK())
+        if self.error is not None:
+            error, self.error = self.error, None
+            raise SolverError(f"block-elimination KKT solver failed: {error}") from error
+
+    def _dispatch(self, phase, n, a, ia, ja, nrhs, b, iparm, pt) -> int:
+        started = time.perf_counter()
+        try:
+            return self._phase(phase, n, a, ia, ja, nrhs, b, iparm, pt)
+        except Exception as exc:  # reported after IPOPT returns; IPOPT sees a failed linear solve
+            self.error = exc
+            return _FAILED
+        finally:
+            kind = {11: "analysis_s", 33: "solve_s"}.get(phase, "factorization_s")
+            self.counts[kind] = self.counts.get(kind, 0.0) + time.perf_counter() - started
+
+    def _phase(self, phase, n, a, ia, ja, nrhs, b, iparm, pt) -> int:
+        key = pt[0] or 0
+        if phase == -1 or phase == 0:
+            self.systems.pop(key, None)
+            return _OK
+        if phase in (11, 12, 13):
+            if key == 0:
+                key = len(self.systems) + 1
+                while key in self.systems:
+                    key += 1
+                pt[0] = key
+            iav = np.ctypeslib.as_array(ia, shape=(n + 1,))
+            jav = np.ctypeslib.as_array(ja, shape=(int(iav[-1]) - 1,))
+            self.systems[key] = _System(self, n, iav, jav)
+            _release_free_memory()
+        system = self.systems[key]
+        nnz = len(system.indices)
+        if phase in (11, 12, 13, 22, 23):
+            if phase == 11:
+                return _OK
+            values = np.ctypeslib.as_array(a, shape=(nnz,))
+            status, negative = system.factorize(values)
+            iparm[13] = 0  # no perturbed pivots
+            iparm[6] = 0
+            if status != _OK:
+                return status
+            iparm[22] = negative
+            iparm[21] = n - negative
+            if phase in (13, 23):
+                return self._phase(33, n, a, ia, ja, nrhs, b, iparm, pt)
+            return _OK
+        if phase == 33:
+            self.counts["solves"] += 1
+            rhs = np.ctypeslib.as_array(b, shape=(nrhs, n))
+            rhs[:] = system.solve(rhs.T.copy()).T
+            return _OK
+        raise SolverError(f"unsupported pardiso phase {phase}")
+
+
+__all__ = ["BlockEliminationKKT", "block_kkt_available", "entry_library", "MAX_COUPLING"]

@@ -1,0 +1,122 @@
+"""The block-elimination KKT solver against dense linear algebra on small augmented systems.
+
+The matrices have IPOPT's layout: variables first (each state's dofs, an output variable that only its
+own equilibrium rows feed, the shared controls), then one constraint per state variable; the upper
+triangle is passed in 1-based CSR with every diagonal entry present, as IPOPT passes it.
+"""
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from cardiac_nlp.nlp.block_kkt import _OK, _SINGULAR, BlockEliminationKKT, _System
+
+
+def _kkt(seed=0, states=3, dofs=7, controls=2, symmetric_core=True, delta_c=0.0):
+    """(dense augmented matrix, upper CSR 1-based ia, ja, values, n_variables, control indices)."""
+    rng = np.random.default_rng(seed)
+    size = dofs + 1  # dofs plus one output variable per state
+    n_x = states * size + controls
+    n_c = states * size
+    n = n_x + n_c
+    A = np.zeros((n, n))
+    mask = np.zeros((n, n), bool)
+    glob = np.arange(states * size, n_x)
+    for k in range(states):
+        v = np.arange(k * size, (k + 1) * size)
+        c = n_x + np.arange(k * size, (k + 1) * size)
+        # equilibrium rows: a sparse tangent K (symmetric or not) against the dofs, plus the controls
+        K = sp.random(dofs, dofs, density=0.4, random_state=rng.integers(1 << 30)).toarray()
+        K = K + K.T  # the pattern of a tangent; its values symmetric for an energy, not for follower loads
+        if not symmetric_core:
+            K *= 1.0 + rng.random((dofs, dofs))
+        K += np.diag(4.0 + rng.random(dofs))
+        J = np.zeros((size, size))
+        J[:dofs, :dofs] = K
+        # output row: y - w . u = 0 (the output depends on the dofs, nothing depends on the output)
+        J[dofs, :dofs] = rng.standard_normal(dofs)
+        J[dofs, dofs] = -1.0
+        Jm = rng.standard_normal((size, controls))
+        Jm[dofs] = 0.0
+        H = sp.random(size, size, density=0.3, random_state=rng.integers(1 << 30)).toarray()
+        H = H + H.T + np.diag(rng.random(size))
+        Hm = rng.standard_normal((size, controls))
+        for rows, cols, block in ((c, v, J), (c, glob, Jm), (v, v, H), (v, glob, Hm)):
+            A[np.ix_(rows, cols)] = block
+            A[np.ix_(cols, rows)] = block.T
+            mask[np.ix_(rows, cols)] = mask[np.ix_(cols, rows)] = True
+    D = rng.standard_normal((controls, controls))
+    A[np.ix_(glob, glob)] = D @ D.T + 5.0 * np.eye(controls)
+    mask[np.ix_(glob, glob)] = True
+    A[n_x:, n_x:] = -delta_c * np.eye(n_c)
+    mask |= np.eye(n, dtype=bool)
+    mask &= (A != 0) | np.eye(n, dtype=bool)
+    upper = sp.csr_matrix((A[np.triu(mask)], np.nonzero(np.triu(mask))), shape=(n, n))
+    upper.sort_indices()
+    return A, upper.indptr + 1, upper.indices + 1, upper.data.copy(), n_x, glob
+
+
+def _system(A, ia, ja, n_x, glob):
+    owner = BlockEliminationKKT(n_x, A.shape[0] - n_x, glob)
+    return owner, _System(owner, A.shape[0], ia, ja)
+
+
+@pytest.mark.parametrize("symmetric_core", [True, False])
+def test_block_solve_and_inertia_match_dense_linear_algebra(symmetric_core):
+    A, ia, ja, a, n_x, glob = _kkt(symmetric_core=symmetric_core)
+    owner, system = _system(A, ia, ja, n_x, glob)
+    assert system.mode == "blocks" and owner.counts["blocks"] == 3 and owner.counts["coupling"] == len(glob)
+    assert all(len(b.J.rr) == 1 for b in system.blocks)  # the output row is split off the core
+    status, negative = system.factorize(a)
+    assert status == _OK and owner.counts["block_factorizations"] == 1
+    assert negative == int((np.linalg.eigvalsh(A) < 0).sum())
+    assert owner.counts["symmetric_cores"] == (3 if symmetric_core else 0)
+    b = np.random.default_rng(1).standard_normal((A.shape[0], 3))
+    x = system.solve(b)
+    np.testing.assert_allclose(A @ x, b, atol=1e-10 * np.abs(b).max())
+    np.testing.assert_allclose(x, np.linalg.solve(A, b), rtol=1e-8, atol=1e-10)
+
+
+def test_inertia_counts_an_indefinite_reduced_hessian():
+    A, ia, ja, a, n_x, glob = _kkt(seed=3)
+    rows = np.repeat(np.arange(A.shape[0]), np.diff(ia)) + 1
+    a = a.copy()
+    for g in glob:  # a negative curvature in one control direction
+        a[(rows == g + 1) & (ja == g + 1)] -= 1e3
+    A = A.copy()
+    A[glob, glob] -= 1e3
+    owner, system = _system(A, ia, ja, n_x, glob)
+    status, negative = system.factorize(a)
+    assert status == _OK
+    assert negative == int((np.linalg.eigvalsh(A) < 0).sum()) > A.shape[0] - n_x
+
+
+def test_regularised_constraints_fall_back_to_the_whole_matrix():
+    A, ia, ja, a, n_x, glob = _kkt(seed=5, delta_c=1e-6)
+    owner, system = _system(A, ia, ja, n_x, glob)
+    status, negative = system.factorize(a)
+    assert status == _OK and owner.counts["general_factorizations"] == 1
+    assert negative == int((np.linalg.eigvalsh(A) < 0).sum())
+    b = np.random.default_rng(2).standard_normal((A.shape[0], 2))
+    np.testing.assert_allclose(system.solve(b), np.linalg.solve(A, b), rtol=1e-6, atol=1e-8)
+
+
+def test_singular_state_jacobian_is_reported_to_ipopt_as_singular():
+    A, ia, ja, a, n_x, glob = _kkt(seed=7)
+    rows = np.repeat(np.arange(A.shape[0]), np.diff(ia))
+    cols = ja - 1
+    a = a.copy()
+    # zero the first state's equilibrium row 0 against its dofs and controls: J_1 loses rank
+    a[(rows < 8) & (cols == n_x)] = 0.0
+    owner, system = _system(A, ia, ja, n_x, glob)
+    status, _ = system.factorize(a)
+    assert status == _SINGULAR
+
+
+def test_one_state_is_factorised_whole():
+    A, ia, ja, a, n_x, glob = _kkt(seed=9, states=1)
+    owner, system = _system(A, ia, ja, n_x, glob)
+    assert system.mode == "general"
+    status, negative = system.factorize(a)
+    assert status == _OK and negative == int((np.linalg.eigvalsh(A) < 0).sum())
+    b = np.random.default_rng(4).standard_normal(A.shape[0])
+    np.testing.assert_allclose(system.solve(b[:, None])[:, 0], np.linalg.solve(A, b), rtol=1e-8, atol=1e-10)
