@@ -22,6 +22,7 @@ adjoint states lambda_k = 2 omega_k (t_k - d_k) lambda_t,k, same sign, no scalin
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -33,12 +34,17 @@ from pyomo.common.gc_manager import PauseGC
 
 from ...errors import ConvergenceError, InputError
 from ...mechanics.adjoint import adjoint_solve
+from ...mechanics.newton import ContinuationSolver
 from ...nlp.fullspace import FullSpaceNLP, control_fields, new_model, solve_full_space, state_builder, tally
 from ...nlp.lifting import lifted_stress_law
 from ...nlp.result import FitResult
 from .data import ShearData
 from .model import parse_mode
 from .problem import ShearFitProblem
+
+
+#: Newton's relative tolerance of the forward start of the full space (IPOPT converges the states)
+INITIAL_RTOL = 1e-6
 
 
 @dataclass
@@ -88,10 +94,17 @@ def _top_row_indicator(pb, j: int) -> np.ndarray:
     return e
 
 
-def forward_states(model, mode: str, shears, params) -> list:
-    """Converged Newton results along the shears of one mode (as ``FEShearModel.forces``), with ``inputs``."""
+def forward_states(model, mode: str, shears, params, rtol: float | None = None) -> list:
+    """Converged Newton results along the shears of one mode (as ``FEShearModel.forces``), with ``inputs``.
+
+    ``rtol``: Newton's relative residual tolerance instead of the model's (a start for the full space,
+    whose IPOPT iterations converge the states themselves, needs fewer digits than a forward answer).
+    """
     _, j = parse_mode(mode)
     pb, cs = model.problem(mode)
+    if rtol is not None:
+        cs = ContinuationSolver(pb, max_increment=cs.max_increment, predictor=cs.predictor,
+                                newton=dataclasses.replace(cs.newton, rtol=rtol))
     fields = _param_fields(model, params)
     start = pb.with_inputs({**fields, "dirichlet:top": _top_values(pb, j, 0.0)})
     w = pb.zero_state()
@@ -114,13 +127,15 @@ def _report(nlp: ShearFullSpace) -> dict:
 
 
 def build_full_space(problem: ShearFitProblem, m0, *, initialize: str = "forward", formulation: str = "greybox",
-                     parameter_copies: bool = True, share_threshold: int = 8, max_tree: int = 60) -> ShearFullSpace:
+                     parameter_copies: bool = True, share_threshold: int = 8, max_tree: int = 60,
+                     initial_rtol: float | None = INITIAL_RTOL) -> ShearFullSpace:
     """The Pyomo model of the full-space shear fit (see the module docstring).
 
     ``initialize="forward"`` starts every state at the forward solution for ``m0`` (Newton continuation
     along each mode; lifted variables at their definitions); ``"affine"`` at the homogeneous simple shear
     u = c/L X_i e_j (which meets both plates' conditions) with zero pressure, without any forward solve;
-    ``"zero"`` at the undeformed state with the prescribed plate displacement.  ``formulation``: ``greybox``
+    ``"zero"`` at the undeformed state with the prescribed plate displacement; ``initial_rtol``: Newton's
+    relative tolerance of the forward start (None: the model's own, a converged forward solution).  ``formulation``: ``greybox``
     (states and parameters only, kernel-served equilibrium; ``parameter_copies`` per state, the default:
     the shared parameter columns couple all states in the KKT factorisation, and on the Dokos N = 3 fit,
     G = 10, the fit took about 7x more CPU time without copies) or ``lifted``
@@ -133,7 +148,7 @@ def build_full_space(problem: ShearFitProblem, m0, *, initialize: str = "forward
     else:
         options = {"share_threshold": share_threshold, "max_tree": max_tree}
     with PauseGC():
-        return _build(problem, m0, initialize, formulation, options)
+        return _build(problem, m0, initialize, formulation, options, initial_rtol)
 
 
 def _affine_state(pb, mode: str, c: float) -> np.ndarray:
@@ -145,7 +160,7 @@ def _affine_state(pb, mode: str, c: float) -> np.ndarray:
     return np.concatenate([u.reshape(-1), np.zeros(pb.space.n_p)])
 
 
-def _build(problem: ShearFitProblem, m0, initialize, formulation, builder_options) -> ShearFullSpace:
+def _build(problem: ShearFitProblem, m0, initialize, formulation, builder_options, initial_rtol) -> ShearFullSpace:
     started = time.perf_counter()
     m0 = problem.clip(problem.param_vector(m0))
     model, cvars = new_model("shear_fullspace", problem.controls, m0)
@@ -181,7 +196,7 @@ def _build(problem: ShearFitProblem, m0, initialize, formulation, builder_option
         shears = problem.points[mode][0]
         if initialize == "forward":
             t0 = time.perf_counter()
-            for k, res in enumerate(forward_states(sm, mode, shears, m0)):
+            for k, res in enumerate(forward_states(sm, mode, shears, m0, rtol=initial_rtol)):
                 initial[mode, k] = res.w
             forward_s += time.perf_counter() - t0
         elif initialize not in INITIALIZATIONS:
