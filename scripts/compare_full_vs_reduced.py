@@ -43,9 +43,9 @@ import time
 from pathlib import Path
 
 DEFAULT_CASES = ("shear-homogeneous", "shear-fe-n1", "shear-fe-n2", "shear-fe-n3-g3", "lv-coarse", "lv-paper2-4x8x1")
-PATHS = ("full", "reduced-lbfgs", "reduced-gn")
+PATHS = ("full", "full-mumps", "reduced-lbfgs", "reduced-gn")
 KEYS = ("params", "objective", "iterations", "wall_s", "peak_mem_mb", "n_variables", "n_constraints",
-        "function_evaluations", "gradient_evaluations", "linear_solves", "build_s")
+        "function_evaluations", "gradient_evaluations", "linear_solves", "state_factorizations", "build_s")
 
 
 # ------------------------------------------------------------------------------------------------ worker
@@ -99,6 +99,8 @@ def _row(r, setup_s: float, **extra) -> dict:
             "n_variables": c.get("n_variables"), "n_constraints": c.get("n_constraints"),
             "function_evaluations": r.evaluations, "gradient_evaluations": r.gradient_evaluations,
             "linear_solves": c.get("linear_solves"), "build_s": c.get("build_s", 0.0),
+            "state_factorizations": c.get("state_factorizations", (c.get("model") or {}).get("newton_iterations")),
+            "kkt": {k: v for k, v in c.items() if k.startswith("kkt_")},
             "solve_s": c.get("solve_s", r.wall_s), "setup_s": setup_s, "status": r.status, "status_msg": r.message,
             "optimizer": r.optimizer, **extra}
 
@@ -109,14 +111,17 @@ def run_worker(case: str, path: str, args) -> dict:
     opts = {"tol": args.tol, "max_iter": args.max_iter}
     if args.max_wall:
         opts["max_wall_time"] = float(args.max_wall)
-    hessian = {"full": None, "reduced-lbfgs": "limited-memory", "reduced-gn": "gauss-newton"}[path]
+    hessian = {"full": None, "full-mumps": None, "reduced-lbfgs": "limited-memory",
+               "reduced-gn": "gauss-newton"}[path]
+    full = path.startswith("full")
+    kkt = {"kkt": "whole"} if path == "full-mumps" else {}
     if case.startswith("lv-"):
         from cardiac_nlp.experiments.lv import contraction_fit as lv
 
         problem, gamma0 = _lv_problem(case, args)
         setup_s = time.perf_counter() - t_start
-        r = lv.fit_contraction(problem, gamma0, space="full" if path == "full" else "reduced",
-                               hessian=hessian, options=opts)
+        r = lv.fit_contraction(problem, gamma0, space="full" if full else "reduced", hessian=hessian,
+                               options=opts, **kkt)
         return _row(r, setup_s, state_residual=lv.lv_state_residual(problem, r),
                     objective_parts=r.report["parts"], n_gamma=problem.n_gamma)
 
@@ -127,8 +132,8 @@ def run_worker(case: str, path: str, args) -> dict:
     problem, G = _shear_problem(case, args)
     m0 = get_parameter_set("ho2009", args.law)
     setup_s = time.perf_counter() - t_start
-    if path == "full":
-        r = sf.fit(problem, m0, space="full", options=opts)
+    if full:
+        r = sf.fit(problem, m0, space="full", options=opts, **kkt)
         extra = {}
         if r.nlp.states:
             extra["state_residual"] = max(sfs.state_residuals(r.nlp).values())
@@ -200,14 +205,14 @@ def _fmt(v, spec=".3g"):
 
 
 def print_table(cases: list[dict]) -> None:
-    cols = ("path", "status", "objective", "iter", "f-evals", "lin.solves", "n_var", "n_con", "build_s",
-            "wall_s", "cpu_s", "peak_MB")
+    cols = ("path", "status", "objective", "iter", "f-evals", "lin.solves", "state_fact", "n_var", "n_con",
+            "build_s", "wall_s", "cpu_s", "peak_MB")
     print(f"{'case':18s} " + " ".join(f"{c:>13s}" for c in cols))
     for c in cases:
         for path in PATHS:
             r = c.get(path) or {}
             vals = (path, r.get("status"), r.get("objective"), r.get("iterations"), r.get("function_evaluations"),
-                    r.get("linear_solves"), r.get("n_variables"), r.get("n_constraints"), r.get("build_s"),
+                    r.get("linear_solves"), r.get("state_factorizations"), r.get("n_variables"), r.get("n_constraints"), r.get("build_s"),
                     r.get("wall_s"), r.get("cpu_s"), r.get("peak_mem_mb"))
             print(f"{c['case']:18s} " + " ".join(f"{_fmt(v):>13s}" for v in vals))
         for path, q in c["ratio_over_full"].items():
