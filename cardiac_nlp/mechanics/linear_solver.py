@@ -115,7 +115,7 @@ class MKLPardiso:
         return cls._lib
 
     def __init__(self, indptr: np.ndarray, indices: np.ndarray, mtype: int, data: np.ndarray,
-                 single: bool = False, settings: dict[int, int] | None = None):
+                 single: bool = False, settings: dict[int, int] | None = None, perm: np.ndarray | None = None):
         self.fn = self.library()
         self.mtype = mtype
         self.dtype = np.float32 if single else np.float64
@@ -134,8 +134,11 @@ class MKLPardiso:
         ip[34] = 1  # zero-based indices
         for k, v in (settings or {}).items():  # the caller's iparm entries (0-based positions)
             ip[k] = v
-        self.iparm = ip
         self.perm = np.zeros(max(self.n, 1), dtype=np.int32)
+        if perm is not None:  # the caller's fill-reducing ordering (e.g. of an earlier matrix of this pattern)
+            ip[4] = 1
+            self.perm[:] = perm
+        self.iparm = ip
         self.generation = 0
         self._alive = False
         # the analysis reads the values too (weighted matching and scaling of the non-symmetric case)

@@ -129,9 +129,9 @@ class _JacobianFactor:
 
     MAX_REST = 64
 
-    def __init__(self, indptr, indices, pos, size):
+    def __init__(self, indptr, indices, pos, size, orderings: dict):
+        self.orderings = orderings  # shared by the blocks of one system: pattern -> METIS ordering
         self.size = size
-        self.pos = pos
         pattern = sp.csr_matrix((np.ones(len(indices)), indices, indptr), shape=(size, size))
         match = maximum_bipartite_matching(pattern, perm_type="column")
         core_rows = np.arange(size)
@@ -153,6 +153,11 @@ class _JacobianFactor:
         self.symmetric = self._symmetric_pattern(core)
         self.dense = {name: self._dense_positions(where, r, c) for name, (r, c) in
                       {"CR": (self.rc, self.cr), "RC": (self.rr, self.cc), "RR": (self.rr, self.cr)}.items()}
+        # positions in IPOPT's values: the core, its upper triangle and its mirror entries; the dense parts
+        self.core_a = pos[self.core_pos]
+        if self.symmetric:
+            self.upper_a, self.mirror_a = self.core_a[self.upper], self.core_a[self.mirror]
+        self.dense = {name: (flat, pos[p], shape) for name, (flat, p, shape) in self.dense.items()}
         self.solver: MKLPardiso | None = None
 
     def _symmetric_pattern(self, core) -> bool:
@@ -185,34 +190,44 @@ class _JacobianFactor:
         The core solve for the Schur complement Z of the rest shares one call with ``g``; its transposed
         counterpart shares the first :meth:`solve_transpose` call.
         """
-        data = a[self.pos]
-        core = data[self.core_pos]
-        if self.symmetric and np.any(np.abs(core - core[self.mirror]) > 1e-12 * np.abs(core).max()):
-            self.symmetric, self.solver = False, None  # not a symmetric core after all: LU from here on
         if self.symmetric:
-            values = core[self.upper]
+            core = a[self.core_a]
+            if np.any(np.abs(core - a[self.mirror_a]) > 1e-12 * np.abs(core).max()):
+                self.symmetric, self.solver = False, None  # not a symmetric core after all: LU from here on
+        if self.symmetric:
+            values = a[self.upper_a]
             if self.solver is None:
-                self.solver = MKLPardiso(self.upper_indptr, self.core_indices[self.upper], -2, values)
+                self.solver = self._solver(self.upper_indptr, self.core_indices[self.upper], -2, values)
         else:
-            values = core
+            values = a[self.core_a]
             if self.solver is None:
-                self.solver = MKLPardiso(self.core_indptr, self.core_indices, 11, values)
+                self.solver = self._solver(self.core_indptr, self.core_indices, 11, values)
         self.solver.factorize(values)
         if self.solver.iparm[13] > 0:
             return None
         self.Wt = None
         if not len(self.rr):
             return self.solve(g)
-        self.JCR, self.JRC = self._dense(data, "CR"), self._dense(data, "RC")
+        self.JCR, self.JRC = self._dense(a, "CR"), self._dense(a, "RC")
         nr = len(self.rr)
         both = self._core(np.hstack([self.JCR, g[self.rc].reshape(len(self.rc), -1)]))
         self.W = both[:, :nr]
-        Z = self._dense(data, "RR") - self.JRC @ self.W
+        Z = self._dense(a, "RR") - self.JRC @ self.W
         self.Z = scipy.linalg.lu_factor(Z, check_finite=False)
         d = np.abs(np.diag(self.Z[0]))
         if d.min() <= 1e-14 * max(d.max(), 1e-300):
             return None
         return self._combine(g, both[:, nr:].reshape(g[self.rc].shape))
+
+    def _solver(self, indptr, indices, mtype, values) -> MKLPardiso:
+        """MKL PARDISO on the core, with the fill-reducing ordering of the first core of the same pattern
+        and type (the states of one mode share their mesh and boundary conditions: one METIS ordering)."""
+        key = (mtype, len(indptr), hash(indptr.tobytes()), hash(indices.tobytes()))
+        perm = self.orderings.get(key)
+        solver = MKLPardiso(indptr, indices, mtype, values, perm=perm, settings=None if perm is not None else {4: 2})
+        if perm is None:
+            self.orderings[key] = solver.perm.copy()
+        return solver
 
     def _core(self, b, transpose=False):
         """J_CC^{-1} b (or J_CC^{-T} b), solving for the nonzero columns of b only: the parameter copies'
@@ -265,10 +280,10 @@ class _JacobianFactor:
 class _StateBlock:
     """One state's rows of the KKT matrix: J_k (:class:`_JacobianFactor`), H_k, H_km, J_km."""
 
-    def __init__(self, var_nodes, con_nodes, J, H, Hm, Jm, n_global):
+    def __init__(self, var_nodes, con_nodes, J, H, Hm, Jm, n_global, orderings):
         self.var_nodes, self.con_nodes = var_nodes, con_nodes
         nv = len(var_nodes)
-        self.J = _JacobianFactor(*J, nv)
+        self.J = _JacobianFactor(*J, nv, orderings)
         self.H = sp.csr_matrix((np.zeros(len(H[2])), H[1], H[0]), shape=(nv, nv))
         self.H_pos = H[2]
         self.Hm_flat, self.Hm_pos = Hm  # flat index into (nv, n_global), position in a
@@ -398,12 +413,13 @@ class _System:
         self.D_rows, self.D_cols, self.D_pos = gidx[r], gidx[c], pos
         del kind
         self.blocks = []
+        orderings: dict = {}
         for b in range(n_blocks):
             size = len(var_nodes[b])
             J = _csr_positions(Jr[b], Jc[b], Jp[b], size)
             H = _csr_positions(Hr[b], Hc[b], Hp[b], size)
             self.blocks.append(_StateBlock(var_nodes[b], con_nodes[b], J, H, (Mvr[b] * g + Mvg[b], Mvp[b]),
-                                           (Mcr[b] * g + Mcg[b], Mcp[b]), g))
+                                           (Mcr[b] * g + Mcg[b], Mcp[b]), g, orderings))
         self.n_negative_blocks = int(sum(len(c) for c in con_nodes))
         self.counts["blocks"] = n_blocks
         self.counts["coupling"] = g
@@ -478,7 +494,7 @@ def _csr_positions(r, c, pos, size) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     """(indptr, indices, positions in a) of the CSR matrix with entries a[pos] at (r, c)."""
     A = sp.csr_matrix((pos.astype(np.float64) + 1.0, (r, c)), shape=(size, size))
     A.sum_duplicates()
-    return A.indptr.astype(np.int32), A.indices.astype(np.int32), A.data.astype(np.int64) - 1
+    return A.indptr.astype(np.int32), A.indices.astype(np.int32), (A.data - 1.0).astype(np.int32)
 
 
 class BlockEliminationKKT:
@@ -498,8 +514,10 @@ class BlockEliminationKKT:
         self.error: BaseException | None = None
         self._callback = _CALLBACK(self._dispatch)
 
-    def ipopt_options(self) -> dict[str, str]:
-        return {"linear_solver": "pardiso", "pardisolib": str(entry_library())}
+    def ipopt_options(self) -> dict[str, str | int]:
+        """IPOPT's options for this solver: the library, and no forced iterative-refinement solve (the block
+        solves are direct; IPOPT still refines when a residual asks for it)."""
+        return {"linear_solver": "pardiso", "pardisolib": str(entry_library()), "min_refinement_steps": 0}
 
     @contextmanager
     def active(self):

@@ -302,7 +302,8 @@ def solve_pyomo(model, options: Mapping[str, Any] | None = None, *, hessian: str
     kkt = _block_kkt(nlp, coupling_variables, merged_options)
     if kkt is not None:
         for key, val in kkt.ipopt_options().items():
-            problem.add_option(key, val)
+            if key not in merged_options:
+                problem.add_option(key, val)
 
     mult_g, z_l, z_u = _ipopt_multipliers(nlp, warm_start)
     solve_started = perf_counter()
