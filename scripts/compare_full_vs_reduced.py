@@ -17,11 +17,17 @@ counters from a JSON file.  All paths of a case start from the same point:
 
 Paths: ``full`` -- :func:`cardiac_nlp.experiments.shear.fit.fit` with ``space="full"`` /
 :func:`cardiac_nlp.experiments.lv.contraction.fit_contraction` (the grey-box formulation: states and
-parameters only, equilibrium served by the compiled kernels; exact Hessian; MUMPS settings of
+parameters only, equilibrium served by the compiled kernels; hybrid / exact Hessian; IPOPT's KKT systems
+solved by eliminating each state through its own Jacobian, :mod:`cardiac_nlp.nlp.block_kkt`);
+``full-mumps`` -- the same NLP with the whole KKT matrix factorised by IPOPT's MUMPS (settings of
 :data:`cardiac_nlp.nlp.fullspace.FORMULATION_MUMPS_OPTIONS`); ``reduced-lbfgs`` and ``reduced-gn`` -- the reduced driver
 :func:`cardiac_nlp.nlp.minimize.minimize_ipopt` with IPOPT's L-BFGS or the misfit's Gauss-Newton matrix
 (log-scaled parameters).  The comparison always includes both reduced Hessians: Gauss-Newton is the best
 reduced method on the shear fits.
+
+Columns: ``lin.solves`` are the full space's KKT factorisations and the reduced path's Newton and adjoint
+solves; ``state_fact`` the state-sized factorisations (block elimination: KKT factorisations x states;
+reduced: Newton iterations, each at most one).
 
 Output: a table on stdout and, with ``--json PATH``, ``{"cases": [{"case", "full", "reduced-lbfgs",
 "reduced-gn", "ratio_over_full": {path: {...}}}]}`` (rewritten after every case).  Children run
@@ -92,6 +98,11 @@ def _lv_problem(case: str, args):
     return problem, 0.0
 
 
+def _newton_iterations(model_stats):
+    """The reduced path's Newton iterations (each at most one state factorisation)."""
+    return model_stats.get("newton_iterations") if isinstance(model_stats, dict) else None
+
+
 def _row(r, setup_s: float, **extra) -> dict:
     """The comparison's columns from a FitResult."""
     c = r.counts
@@ -99,7 +110,7 @@ def _row(r, setup_s: float, **extra) -> dict:
             "n_variables": c.get("n_variables"), "n_constraints": c.get("n_constraints"),
             "function_evaluations": r.evaluations, "gradient_evaluations": r.gradient_evaluations,
             "linear_solves": c.get("linear_solves"), "build_s": c.get("build_s", 0.0),
-            "state_factorizations": c.get("state_factorizations", (c.get("model") or {}).get("newton_iterations")),
+            "state_factorizations": c.get("state_factorizations", _newton_iterations(c.get("model"))),
             "kkt": {k: v for k, v in c.items() if k.startswith("kkt_")},
             "solve_s": c.get("solve_s", r.wall_s), "setup_s": setup_s, "status": r.status, "status_msg": r.message,
             "optimizer": r.optimizer, **extra}

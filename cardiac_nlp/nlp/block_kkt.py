@@ -149,15 +149,12 @@ class _JacobianFactor:
         core = where[self.rc][:, self.cc].tocsr()
         core.sort_indices()
         self.core_indptr, self.core_indices = core.indptr.astype(np.int32), core.indices.astype(np.int32)
-        self.core_pos = core.data.astype(np.int64) - 1
+        # positions in IPOPT's values (int32: held for every state) of the core, and of its upper triangle
+        # and mirror entries where its pattern is symmetric; of the dense parts
+        self.core_a = pos[core.data.astype(np.int64) - 1]
         self.symmetric = self._symmetric_pattern(core)
-        self.dense = {name: self._dense_positions(where, r, c) for name, (r, c) in
+        self.dense = {name: self._dense_positions(where, r, c, pos) for name, (r, c) in
                       {"CR": (self.rc, self.cr), "RC": (self.rr, self.cc), "RR": (self.rr, self.cr)}.items()}
-        # positions in IPOPT's values: the core, its upper triangle and its mirror entries; the dense parts
-        self.core_a = pos[self.core_pos]
-        if self.symmetric:
-            self.upper_a, self.mirror_a = self.core_a[self.upper], self.core_a[self.mirror]
-        self.dense = {name: (flat, pos[p], shape) for name, (flat, p, shape) in self.dense.items()}
         self.solver: MKLPardiso | None = None
 
     def _symmetric_pattern(self, core) -> bool:
@@ -167,16 +164,16 @@ class _JacobianFactor:
         if not (np.array_equal(t.indptr, core.indptr) and np.array_equal(t.indices, core.indices)):
             return False
         order = np.lexsort((rows, core.indices))  # the entries in the CSR order of the transpose
-        self.mirror = order
         upper = core.indices >= rows
-        self.upper = np.flatnonzero(upper)
+        self.upper = np.flatnonzero(upper).astype(np.int32)
+        self.upper_a, self.mirror_a = self.core_a[self.upper], self.core_a[order]
         self.upper_indptr = np.concatenate([[0], np.cumsum(np.bincount(rows[upper], minlength=core.shape[0]))])
         return True
 
     @staticmethod
-    def _dense_positions(where, r, c):
+    def _dense_positions(where, r, c, pos):
         sub = where[r][:, c].tocoo()
-        return sub.row * len(c) + sub.col, sub.data.astype(np.int64) - 1, (len(r), len(c))
+        return sub.row * len(c) + sub.col, pos[sub.data.astype(np.int64) - 1], (len(r), len(c))
 
     def _dense(self, data, name) -> np.ndarray:
         flat, pos, shape = self.dense[name]
