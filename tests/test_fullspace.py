@@ -303,6 +303,7 @@ def test_warm_start_after_new_data_reuses_the_compiled_nlp(fe_ti_problem, fe_ti_
                               options={"tol": 1e-10, "mu_init": 1e-6, "warm_start_bound_push": 1e-9,
                                        "warm_start_mult_bound_push": 1e-9})
     assert warm.success and warm.counts["build_s"] == 0.0 and warm.iterations <= 10
+    assert warm.counts["kkt_reused_analyses"] == 1 and warm.counts["kkt_blocks"] == full.counts["kkt_blocks"]
     cold = _reduced_gn(nlp.problem, HO_START[:4])
     # the perturbed optimum has b_f at its bound, where the reduced Gauss-Newton iterate stops at 0.0102:
     # compare relative to the parameter scale, and the objective

@@ -34,6 +34,7 @@ functions forward every call (analysis, factorisation, solve, release) to the Py
 from __future__ import annotations
 
 import ctypes
+import hashlib
 import logging
 import threading
 import time
@@ -320,6 +321,7 @@ class _System:
 
     def __init__(self, owner: "BlockEliminationKKT", n: int, ia: np.ndarray, ja: np.ndarray):
         self.n = n
+        self.signature = self.signature_of(n, ia, ja)
         self.indptr = (ia - 1).astype(np.int32)  # IPOPT passes the upper triangle in 1-based CSR
         self.indices = (ja - 1).astype(np.int32)
         self.general: MKLPardiso | None = None
@@ -329,7 +331,22 @@ class _System:
             self._analyse(owner)
         except _Unstructured as why:
             self.mode = "general"
-            owner.counts["unstructured"] = str(why)
+            self.why = str(why)
+        owner.counts.update(self.structure)
+
+    @staticmethod
+    def signature_of(n: int, ia: np.ndarray, ja: np.ndarray) -> tuple:
+        """The sparsity pattern's identity (size, entries and a digest of IPOPT's CSR arrays)."""
+        digest = hashlib.sha1(ia.tobytes())
+        digest.update(ja.tobytes())
+        return n, len(ja), digest.hexdigest()
+
+    @property
+    def structure(self) -> dict:
+        """The counts that describe the analysis (blocks and coupling rows, or why the whole matrix)."""
+        if self.mode == "blocks":
+            return {"blocks": len(self.blocks), "coupling": len(self.global_nodes)}
+        return {"unstructured": self.why}
 
     # ------------------------------------------------------------------------------------------ analysis
     def _analyse(self, owner: "BlockEliminationKKT") -> None:
@@ -418,8 +435,6 @@ class _System:
             self.blocks.append(_StateBlock(var_nodes[b], con_nodes[b], J, H, (Mvr[b] * g + Mvg[b], Mvp[b]),
                                            (Mcr[b] * g + Mcg[b], Mcp[b]), g, orderings))
         self.n_negative_blocks = int(sum(len(c) for c in con_nodes))
-        self.counts["blocks"] = n_blocks
-        self.counts["coupling"] = g
 
     # ------------------------------------------------------------------------------------- factorisation
     def factorize(self, a: np.ndarray) -> tuple[int, int]:
@@ -507,7 +522,9 @@ class BlockEliminationKKT:
         self.n_constraints = int(n_constraints)
         self.global_variables = np.asarray(global_variables, dtype=np.int64)
         self.systems: dict[int, _System] = {}
-        self.counts = {"block_factorizations": 0, "general_factorizations": 0, "solves": 0}
+        self.released: dict[tuple, _System] = {}  # pattern -> analysis of an earlier solve, for the next one
+        self.counts: dict = {}
+        self._reset_counts()
         self.error: BaseException | None = None
         self._callback = _CALLBACK(self._dispatch)
 
@@ -516,10 +533,16 @@ class BlockEliminationKKT:
         solves are direct; IPOPT still refines when a residual asks for it)."""
         return {"linear_solver": "pardiso", "pardisolib": str(entry_library()), "min_refinement_steps": 0}
 
+    def _reset_counts(self) -> None:
+        self.counts.clear()  # in place: the systems hold this dictionary
+        self.counts.update(block_factorizations=0, general_factorizations=0, solves=0, reused_analyses=0)
+
     @contextmanager
     def active(self):
-        """Route the pardiso-interface calls to this solver while IPOPT runs (one solve at a time)."""
+        """Route the pardiso-interface calls to this solver while IPOPT runs (one solve at a time; the counts
+        are this solve's).  A later solve of the same NLP reuses the analysis and the factor handles."""
         entry_library()
+        self._reset_counts()
         with _lock:
             _entry[1].kkt_set_callback(self._callback)
             try:
@@ -544,7 +567,9 @@ class BlockEliminationKKT:
     def _phase(self, phase, n, a, ia, ja, nrhs, b, iparm, pt) -> int:
         key = pt[0] or 0
         if phase == -1 or phase == 0:
-            self.systems.pop(key, None)
+            released = self.systems.pop(key, None)
+            if released is not None:
+                self.released = {released.signature: released}
             return _OK
         if phase in (11, 12, 13):
             if key == 0:
@@ -554,8 +579,15 @@ class BlockEliminationKKT:
                 pt[0] = key
             iav = np.ctypeslib.as_array(ia, shape=(n + 1,))
             jav = np.ctypeslib.as_array(ja, shape=(int(iav[-1]) - 1,))
-            self.systems[key] = _System(self, n, iav, jav)
-            _release_free_memory()
+            signature = _System.signature_of(n, iav, jav)
+            if signature in self.released:
+                system = self.systems[key] = self.released.pop(signature)
+                self.counts["reused_analyses"] += 1
+                self.counts.update(system.structure)
+            else:
+                self.released.clear()
+                self.systems[key] = _System(self, n, iav, jav)
+                _release_free_memory()
         system = self.systems[key]
         nnz = len(system.indices)
         if phase in (11, 12, 13, 22, 23):

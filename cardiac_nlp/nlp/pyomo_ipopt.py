@@ -355,7 +355,11 @@ def _block_kkt(nlp: PyomoNLP, coupling_variables, options: Mapping[str, Any]) ->
         return None  # IPOPT's MUMPS on the whole matrix
     index = {id(v): i for i, v in enumerate(nlp.pyomo_variables)}
     coupling = sorted({index[id(v)] for v in coupling_variables if id(v) in index})
-    return BlockEliminationKKT(nlp.n, nlp.m, coupling)
+    kkt = getattr(nlp, "block_kkt", None)  # a re-solve of this NLP reuses the analysis and factor handles
+    if kkt is None or (kkt.n_variables, kkt.n_constraints) != (nlp.n, nlp.m) \
+            or not np.array_equal(kkt.global_variables, coupling):
+        kkt = nlp.block_kkt = BlockEliminationKKT(nlp.n, nlp.m, coupling)
+    return kkt
 
 
 def _ipopt_bounds(bounds: np.ndarray) -> np.ndarray:
