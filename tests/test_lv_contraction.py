@@ -141,7 +141,9 @@ def test_global_gamma_is_one_control_with_a_consistent_gradient(coarse_state):
     tt = rf.taylor_test(np.array([0.04]), np.array([1.0]), h0=1e-2)
     assert min(tt.rates_1) > 1.9
     ev = rf.evaluate([0.04], gradient=True, gauss_newton=True)
-    assert np.asarray(ev.gauss_newton).shape == (1, 1) and ev.report["parts"]["regularisation"] < 1e-20
+    # a constant gamma has no gradient: its regularisation is round-off of the stiffness matrix's row sums
+    round_off = 1e-13 * 0.04 ** 2 * np.abs(p.K_reg).sum()
+    assert np.asarray(ev.gauss_newton).shape == (1, 1) and abs(ev.report["parts"]["regularisation"]) < round_off
 
 
 def test_failed_forward_solve_is_an_infeasible_point_not_a_crash(coarse_state):
