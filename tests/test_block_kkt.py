@@ -11,9 +11,11 @@ import scipy.sparse as sp
 from cardiac_nlp.nlp.block_kkt import _OK, _SINGULAR, BlockEliminationKKT, _System
 
 
-def _kkt(seed=0, states=3, dofs=7, controls=2, symmetric_core=True, delta_c=0.0):
-    """(dense augmented matrix, upper CSR 1-based ia, ja, values, n_variables, control indices)."""
+def _kkt(seed=0, states=3, dofs=7, controls=2, symmetric_core=True, delta_c=0.0, shared_pattern=False):
+    """(dense augmented matrix, upper CSR 1-based ia, ja, values, n_variables, control indices); with
+    ``shared_pattern`` every state's tangent has the same sparsity (one mesh), other values."""
     rng = np.random.default_rng(seed)
+    tangent_pattern = sp.random(dofs, dofs, density=0.4, random_state=seed).toarray() != 0
     size = dofs + 1  # dofs plus one output variable per state
     n_x = states * size + controls
     n_c = states * size
@@ -26,6 +28,8 @@ def _kkt(seed=0, states=3, dofs=7, controls=2, symmetric_core=True, delta_c=0.0)
         c = n_x + np.arange(k * size, (k + 1) * size)
         # equilibrium rows: a sparse tangent K (symmetric or not) against the dofs, plus the controls
         K = sp.random(dofs, dofs, density=0.4, random_state=rng.integers(1 << 30)).toarray()
+        if shared_pattern:
+            K = tangent_pattern * rng.random((dofs, dofs))
         K = K + K.T  # the pattern of a tangent; its values symmetric for an energy, not for follower loads
         if not symmetric_core:
             K *= 1.0 + rng.random((dofs, dofs))
@@ -74,6 +78,17 @@ def test_block_solve_and_inertia_match_dense_linear_algebra(symmetric_core):
     x = system.solve(b)
     np.testing.assert_allclose(A @ x, b, atol=1e-10 * np.abs(b).max())
     np.testing.assert_allclose(x, np.linalg.solve(A, b), rtol=1e-8, atol=1e-10)
+
+
+def test_states_of_one_pattern_share_its_analysis_and_ordering():
+    A, ia, ja, a, n_x, glob = _kkt(seed=11, states=4, shared_pattern=True)
+    owner, system = _system(A, ia, ja, n_x, glob)
+    assert len({id(b.J.pattern) for b in system.blocks}) == 1
+    status, negative = system.factorize(a)
+    assert status == _OK and negative == int((np.linalg.eigvalsh(A) < 0).sum())
+    assert list(system.blocks[0].J.pattern.orderings) == [-2]
+    b = np.random.default_rng(3).standard_normal((A.shape[0], 2))
+    np.testing.assert_allclose(system.solve(b), np.linalg.solve(A, b), rtol=1e-8, atol=1e-10)
 
 
 def test_inertia_counts_an_indefinite_reduced_hessian():

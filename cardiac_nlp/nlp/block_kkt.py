@@ -117,21 +117,21 @@ class _Unstructured(Exception):
     """The matrix does not have the block structure the elimination needs."""
 
 
-class _JacobianFactor:
-    """A factorisation of one state's square constraint Jacobian J (CSR pattern, positions in IPOPT's values).
+class _JacobianPattern:
+    """The analysis of one sparsity pattern of a state's square constraint Jacobian J, shared by the states
+    with that pattern (those of one shear mode share mesh and boundary conditions).
 
     The block-triangular structure of J (a perfect matching, then the strongly connected components of the
     matched graph) separates its largest irreducible block -- the equilibrium rows against the dofs -- from
-    the few rows and columns of outputs and parameter copies, which J couples only one way.  The core J_CC
-    is factorised sparse: LDL^T (1x1 pivots) where it is symmetric in the order of its rows and columns, as
-    the tangent of a hyperelastic energy is, LU otherwise; the rest enters through the small dense
-    Schur complement Z = J_RR - J_RC J_CC^{-1} J_CR.
+    the few rows and columns of outputs and parameter copies, which J couples only one way.  Entries are
+    numbered in J's CSR order: ``core_entries`` of the core's CSR (rows ``rc``, columns ``cc``), ``upper``
+    and ``mirror`` of its upper triangle and transpose where its pattern is symmetric, ``dense`` of the rest
+    (rows ``rr``, columns ``cr``).  ``orderings`` holds PARDISO's METIS ordering of the core per matrix type.
     """
 
     MAX_REST = 64
 
-    def __init__(self, indptr, indices, pos, size, orderings: dict):
-        self.orderings = orderings  # shared by the blocks of one system: pattern -> METIS ordering
+    def __init__(self, indptr, indices, size):
         self.size = size
         pattern = sp.csr_matrix((np.ones(len(indices)), indices, indptr), shape=(size, size))
         match = maximum_bipartite_matching(pattern, perm_type="column")
@@ -150,13 +150,11 @@ class _JacobianFactor:
         core = where[self.rc][:, self.cc].tocsr()
         core.sort_indices()
         self.core_indptr, self.core_indices = core.indptr.astype(np.int32), core.indices.astype(np.int32)
-        # positions in IPOPT's values (int32: held for every state) of the core, and of its upper triangle
-        # and mirror entries where its pattern is symmetric; of the dense parts
-        self.core_a = pos[core.data.astype(np.int64) - 1]
+        self.core_entries = (core.data - 1.0).astype(np.int32)
         self.symmetric = self._symmetric_pattern(core)
-        self.dense = {name: self._dense_positions(where, r, c, pos) for name, (r, c) in
+        self.dense = {name: self._dense_entries(where, r, c) for name, (r, c) in
                       {"CR": (self.rc, self.cr), "RC": (self.rr, self.cc), "RR": (self.rr, self.cr)}.items()}
-        self.solver: MKLPardiso | None = None
+        self.orderings: dict[int, np.ndarray] = {}
 
     def _symmetric_pattern(self, core) -> bool:
         rows = np.repeat(np.arange(core.shape[0]), np.diff(core.indptr))
@@ -164,17 +162,61 @@ class _JacobianFactor:
         t.sort_indices()
         if not (np.array_equal(t.indptr, core.indptr) and np.array_equal(t.indices, core.indices)):
             return False
-        order = np.lexsort((rows, core.indices))  # the entries in the CSR order of the transpose
+        self.mirror = np.lexsort((rows, core.indices)).astype(np.int32)  # core entries in transpose order
         upper = core.indices >= rows
         self.upper = np.flatnonzero(upper).astype(np.int32)
-        self.upper_a, self.mirror_a = self.core_a[self.upper], self.core_a[order]
         self.upper_indptr = np.concatenate([[0], np.cumsum(np.bincount(rows[upper], minlength=core.shape[0]))])
+        self.upper_indices = self.core_indices[self.upper]
         return True
 
     @staticmethod
-    def _dense_positions(where, r, c, pos):
+    def _dense_entries(where, r, c):
         sub = where[r][:, c].tocoo()
-        return sub.row * len(c) + sub.col, pos[sub.data.astype(np.int64) - 1], (len(r), len(c))
+        return sub.row * len(c) + sub.col, (sub.data - 1.0).astype(np.int32), (len(r), len(c))
+
+    def solver(self, mtype: int, values: np.ndarray) -> MKLPardiso:
+        """MKL PARDISO on a core of this pattern (``mtype`` -2: its upper triangle, 11: all of it), with the
+        METIS ordering of the first such core."""
+        indptr, indices = ((self.upper_indptr, self.upper_indices) if mtype == -2
+                           else (self.core_indptr, self.core_indices))
+        perm = self.orderings.get(mtype)
+        solver = MKLPardiso(indptr, indices, mtype, values, perm=perm, settings=None if perm is not None else {4: 2})
+        if perm is None:
+            self.orderings[mtype] = solver.perm.copy()
+        return solver
+
+    @staticmethod
+    def shared(indptr, indices, size, patterns: dict) -> "_JacobianPattern":
+        """The analysis of this pattern from ``patterns`` (pattern digest -> analysis), made if missing."""
+        digest = hashlib.sha1(indptr.tobytes())
+        digest.update(indices.tobytes())
+        key = (size, digest.hexdigest())
+        if key not in patterns:
+            patterns[key] = _JacobianPattern(indptr, indices, size)
+        return patterns[key]
+
+
+class _JacobianFactor:
+    """A factorisation of one state's square constraint Jacobian J with the analysis of its pattern
+    (:class:`_JacobianPattern`) and the positions of its entries in IPOPT's values.
+
+    The core J_CC is factorised sparse: LDL^T (1x1 pivots) where it is symmetric in the order of its rows
+    and columns, as the tangent of a hyperelastic energy is, LU otherwise; the rest enters through the small
+    dense Schur complement Z = J_RR - J_RC J_CC^{-1} J_CR.
+    """
+
+    def __init__(self, indptr, indices, pos, size, patterns: dict):
+        pattern = self.pattern = _JacobianPattern.shared(indptr, indices, size, patterns)
+        self.size = size
+        self.rc, self.cc, self.rr, self.cr = pattern.rc, pattern.cc, pattern.rr, pattern.cr
+        # positions in IPOPT's values (int32: held for every state) of the core, and of its upper triangle
+        # and mirror entries where its pattern is symmetric; of the dense parts
+        self.core_a = pos[pattern.core_entries]
+        self.symmetric = pattern.symmetric
+        if self.symmetric:
+            self.upper_a, self.mirror_a = self.core_a[pattern.upper], self.core_a[pattern.mirror]
+        self.dense = {name: (flat, pos[entries], shape) for name, (flat, entries, shape) in pattern.dense.items()}
+        self.solver: MKLPardiso | None = None
 
     def _dense(self, data, name) -> np.ndarray:
         flat, pos, shape = self.dense[name]
@@ -192,14 +234,9 @@ class _JacobianFactor:
             core = a[self.core_a]
             if np.any(np.abs(core - a[self.mirror_a]) > 1e-12 * np.abs(core).max()):
                 self.symmetric, self.solver = False, None  # not a symmetric core after all: LU from here on
-        if self.symmetric:
-            values = a[self.upper_a]
-            if self.solver is None:
-                self.solver = self._solver(self.upper_indptr, self.core_indices[self.upper], -2, values)
-        else:
-            values = a[self.core_a]
-            if self.solver is None:
-                self.solver = self._solver(self.core_indptr, self.core_indices, 11, values)
+        values = a[self.upper_a] if self.symmetric else a[self.core_a]
+        if self.solver is None:
+            self.solver = self.pattern.solver(-2 if self.symmetric else 11, values)
         self.solver.factorize(values)
         if self.solver.iparm[13] > 0:
             return None
@@ -216,16 +253,6 @@ class _JacobianFactor:
         if d.min() <= 1e-14 * max(d.max(), 1e-300):
             return None
         return self._combine(g, both[:, nr:].reshape(g[self.rc].shape))
-
-    def _solver(self, indptr, indices, mtype, values) -> MKLPardiso:
-        """MKL PARDISO on the core, with the fill-reducing ordering of the first core of the same pattern
-        and type (the states of one mode share their mesh and boundary conditions: one METIS ordering)."""
-        key = (mtype, len(indptr), hash(indptr.tobytes()), hash(indices.tobytes()))
-        perm = self.orderings.get(key)
-        solver = MKLPardiso(indptr, indices, mtype, values, perm=perm, settings=None if perm is not None else {4: 2})
-        if perm is None:
-            self.orderings[key] = solver.perm.copy()
-        return solver
 
     def _core(self, b, transpose=False):
         """J_CC^{-1} b (or J_CC^{-T} b), solving for the nonzero columns of b only: the parameter copies'
@@ -278,10 +305,10 @@ class _JacobianFactor:
 class _StateBlock:
     """One state's rows of the KKT matrix: J_k (:class:`_JacobianFactor`), H_k, H_km, J_km."""
 
-    def __init__(self, var_nodes, con_nodes, J, H, Hm, Jm, n_global, orderings):
+    def __init__(self, var_nodes, con_nodes, J, H, Hm, Jm, n_global, patterns):
         self.var_nodes, self.con_nodes = var_nodes, con_nodes
         nv = len(var_nodes)
-        self.J = _JacobianFactor(*J, nv, orderings)
+        self.J = _JacobianFactor(*J, nv, patterns)
         self.H = sp.csr_matrix((np.zeros(len(H[2])), H[1], H[0]), shape=(nv, nv))
         self.H_pos = H[2]
         self.Hm_flat, self.Hm_pos = Hm  # flat index into (nv, n_global), position in a
@@ -427,13 +454,13 @@ class _System:
         self.D_rows, self.D_cols, self.D_pos = gidx[r], gidx[c], pos
         del kind
         self.blocks = []
-        orderings: dict = {}
+        patterns: dict = {}  # Jacobian pattern -> its analysis, shared by the blocks
         for b in range(n_blocks):
             size = len(var_nodes[b])
             J = _csr_positions(Jr[b], Jc[b], Jp[b], size)
             H = _csr_positions(Hr[b], Hc[b], Hp[b], size)
             self.blocks.append(_StateBlock(var_nodes[b], con_nodes[b], J, H, (Mvr[b] * g + Mvg[b], Mvp[b]),
-                                           (Mcr[b] * g + Mcg[b], Mcp[b]), g, orderings))
+                                           (Mcr[b] * g + Mcg[b], Mcp[b]), g, patterns))
         self.n_negative_blocks = int(sum(len(c) for c in con_nodes))
 
     # ------------------------------------------------------------------------------------- factorisation
