@@ -43,8 +43,10 @@ from .model import parse_mode
 from .problem import ShearFitProblem
 
 
-#: Newton's relative tolerance of the forward start of the full space (IPOPT converges the states)
+#: Newton's relative tolerance and the continuation's largest shear step of the full space's forward start
+#: (IPOPT converges the states): at N = 3 (60 states) 281 instead of 409 Newton iterations, 1.8 s instead of 3.3 s
 INITIAL_RTOL = 1e-6
+INITIAL_MAX_SHEAR_INCREMENT = 0.2
 
 
 @dataclass
@@ -94,17 +96,21 @@ def _top_row_indicator(pb, j: int) -> np.ndarray:
     return e
 
 
-def forward_states(model, mode: str, shears, params, rtol: float | None = None) -> list:
+def forward_states(model, mode: str, shears, params, rtol: float | None = None,
+                   max_shear_increment: float | None = None) -> list:
     """Converged Newton results along the shears of one mode (as ``FEShearModel.forces``), with ``inputs``.
 
-    ``rtol``: Newton's relative residual tolerance instead of the model's (a start for the full space,
-    whose IPOPT iterations converge the states themselves, needs fewer digits than a forward answer).
+    ``rtol``: Newton's relative residual tolerance instead of the model's, ``max_shear_increment``: the
+    continuation's largest shear step instead of the model's (halved on failure as always) -- a start for
+    the full space, whose IPOPT iterations converge the states themselves, needs neither all the digits nor
+    the small steps of a forward answer.
     """
     _, j = parse_mode(mode)
     pb, cs = model.problem(mode)
-    if rtol is not None:
-        cs = ContinuationSolver(pb, max_increment=cs.max_increment, predictor=cs.predictor,
-                                newton=dataclasses.replace(cs.newton, rtol=rtol))
+    if rtol is not None or max_shear_increment is not None:
+        cap = {"dirichlet:top": max_shear_increment * model.side} if max_shear_increment else cs.max_increment
+        cs = ContinuationSolver(pb, max_increment=cap, predictor=cs.predictor,
+                                newton=dataclasses.replace(cs.newton, rtol=rtol or cs.newton.rtol))
     fields = _param_fields(model, params)
     start = pb.with_inputs({**fields, "dirichlet:top": _top_values(pb, j, 0.0)})
     w = pb.zero_state()
@@ -135,7 +141,8 @@ def build_full_space(problem: ShearFitProblem, m0, *, initialize: str = "forward
     along each mode; lifted variables at their definitions); ``"affine"`` at the homogeneous simple shear
     u = c/L X_i e_j (which meets both plates' conditions) with zero pressure, without any forward solve;
     ``"zero"`` at the undeformed state with the prescribed plate displacement; ``initial_rtol``: Newton's
-    relative tolerance of the forward start (None: the model's own, a converged forward solution).  ``formulation``: ``greybox``
+    relative tolerance of the forward start, whose continuation then takes shear steps up to
+    :data:`INITIAL_MAX_SHEAR_INCREMENT` (None: the model's own settings, a converged forward solution).  ``formulation``: ``greybox``
     (states and parameters only, kernel-served equilibrium; ``parameter_copies`` per state, the default:
     the shared parameter columns couple all states in the KKT factorisation, and on the Dokos N = 3 fit,
     G = 10, the fit took about 7x more CPU time without copies) or ``lifted``
@@ -196,7 +203,9 @@ def _build(problem: ShearFitProblem, m0, initialize, formulation, builder_option
         shears = problem.points[mode][0]
         if initialize == "forward":
             t0 = time.perf_counter()
-            for k, res in enumerate(forward_states(sm, mode, shears, m0, rtol=initial_rtol)):
+            for k, res in enumerate(forward_states(sm, mode, shears, m0, rtol=initial_rtol,
+                                                      max_shear_increment=INITIAL_MAX_SHEAR_INCREMENT
+                                                      if initial_rtol is not None else None)):
                 initial[mode, k] = res.w
             forward_s += time.perf_counter() - t0
         elif initialize not in INITIALIZATIONS:
