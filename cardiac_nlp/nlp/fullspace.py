@@ -185,7 +185,8 @@ def solve_full_space(nlp: FullSpaceNLP, *, hessian: str = "exact", options: Mapp
     exact) or ``limited-memory`` (:mod:`cardiac_nlp.nlp.pyomo_ipopt`).  ``kkt``: ``blocks`` solves IPOPT's
     KKT systems by eliminating every state through its own Jacobian, the controls by their dense Schur
     complement (:mod:`cardiac_nlp.nlp.block_kkt`; the whole matrix by MKL PARDISO where that structure is
-    absent, e.g. a single state); ``whole`` lets IPOPT factorise the whole matrix with MUMPS.  An
+    absent, e.g. a single state; MUMPS for models without states); ``whole`` lets IPOPT factorise the whole
+    matrix with MUMPS.  An
     ``options`` entry ``linear_solver`` overrides both.
     """
     from .pyomo_ipopt import solve_pyomo
@@ -205,7 +206,8 @@ def solve_full_space(nlp: FullSpaceNLP, *, hessian: str = "exact", options: Mapp
     raw_warm = warm_start.raw if warm_start is not None else None
     with PauseGC():  # loading ~1e5 primal values and duals into Pyomo is GC-bound otherwise
         res = solve_pyomo(target, merged, hessian=hessian, tee=tee, max_iter=max_iter, history=history,
-                          warm_start=raw_warm, coupling_variables=nlp.control_vars if kkt == "blocks" else None)
+                          warm_start=raw_warm,
+                          coupling_variables=nlp.control_vars if kkt == "blocks" and nlp.states else None)
     nlp.bridge = res.nlp
     model_build = 0.0 if reused else nlp.build_s
     bridge_build = 0.0 if reused else res.nlp.build_seconds
