@@ -11,18 +11,21 @@ rows), the KKT matrix IPOPT factorises at every iteration is, after a permutatio
 
 with J_k = dc_k/dv_k square (a state's equilibrium, output and linking rows against its own variables).
 While IPOPT does not regularise the constraints (d_c = 0) and J_k is regular, B_k z = (f, g) is solved with
-two substitutions of one LU factorisation of J_k -- J_k x = g, J_k^T y = f - H_k x -- and the controls by
+two substitutions of one factorisation of J_k -- J_k x = g, J_k^T y = f - H_k x (:class:`_JacobianFactor`:
+an LDL^T or LU of the equilibrium core, the output and copy rows by a small Schur complement) -- and the controls by
 the dense Schur complement S = D - sum_k C_k^T B_k^{-1} C_k.  By Haynsworth's inertia formula each B_k
 has exactly |c_k| negative eigenvalues, so the inertia IPOPT checks is sum_k |c_k| + (negative
 eigenvalues of S): S is the reduced Hessian, and its definiteness is what IPOPT's inertia correction needs.
-The work per factorisation is K sparse LU factorisations of state size (what a reduced-space Newton step
+The work per factorisation is K sparse factorisations of state size (what a reduced-space Newton step
 factorises) instead of one factorisation of the whole indefinite system, whose fill couples each state's
-two halves; memory is the K state-sized factors.
+two halves; memory is the K state-sized factors.  States with one Jacobian pattern share its analysis
+(:class:`_JacobianPattern`), and a later solve of the same NLP reuses the whole analysis.
 
 The blocks are found from the matrix: removing the control rows and columns, the connected components of
 the rest are the states.  Components that are not square (as many variables as constraints) join the
 dense coupling block.  Whenever the structure does not allow the elimination -- a regularised constraint
-block (d_c > 0, after IPOPT found the Jacobian singular), or a dense block above :data:`MAX_COUPLING` --
+block (d_c > 0, after IPOPT found the Jacobian singular), a single state (nothing to decouple), or a dense
+block above :data:`MAX_COUPLING` --
 the whole matrix is factorised by MKL PARDISO (symmetric indefinite, Bunch-Kaufman pivots, matching),
 which reports the inertia itself.
 
