@@ -216,6 +216,28 @@ _PARDISO_ERRORS = {-1: ": input inconsistent", -2: ": not enough memory", -3: ":
                    -7: ": diagonal matrix is singular", -8: ": 32-bit integer overflow problem"}
 
 
+def _csr_rows(indptr: np.ndarray) -> np.ndarray:
+    return np.repeat(np.arange(len(indptr) - 1, dtype=np.int32), np.diff(indptr))
+
+
+def upper_triangle(indptr: np.ndarray, indices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(positions of the entries with column >= row, the indptr of those entries) of a square CSR pattern."""
+    rows = _csr_rows(indptr)
+    upper = indices >= rows
+    counts = np.bincount(rows[upper], minlength=len(indptr) - 1)
+    return np.flatnonzero(upper), np.concatenate([[0], np.cumsum(counts)])
+
+
+def transpose_order(indptr: np.ndarray, indices: np.ndarray) -> np.ndarray | None:
+    """For each entry (i, j) of a square CSR pattern with sorted indices, the position of entry (j, i);
+    None if the pattern is not structurally symmetric."""
+    rows = _csr_rows(indptr)
+    order = np.lexsort((rows, indices))  # the entries in the CSR order of the transpose
+    if not (np.array_equal(rows[order], indices) and np.array_equal(indices[order], rows)):
+        return None
+    return order
+
+
 class _PatternHandle:
     """One PARDISO instance per sparsity pattern (and matrix type), shared by the factorisations of the
     successive tangents of a Newton solve; for symmetric matrices it also holds the positions of the upper
@@ -231,15 +253,12 @@ class _PatternHandle:
         self.full_indices = A.indices
         self.mirror = None
         if mtype == -2:
-            rows = np.repeat(np.arange(A.shape[0], dtype=np.int32), np.diff(A.indptr))
-            upper = A.indices >= rows
-            self.upper = np.flatnonzero(upper)
+            self.upper, indptr = upper_triangle(A.indptr, A.indices)
             if symmetric_part:
-                order = np.lexsort((rows, A.indices))  # the entries in the CSR order of A^T
-                if not (np.array_equal(rows[order], A.indices) and np.array_equal(A.indices[order], rows)):
+                order = transpose_order(A.indptr, A.indices)
+                if order is None:
                     raise SolverError("the symmetric part needs a structurally symmetric matrix")
                 self.mirror = order[self.upper]
-            indptr = np.concatenate([[0], np.cumsum(np.bincount(rows[upper], minlength=A.shape[0]))])
             self.solver = MKLPardiso(indptr, A.indices[self.upper], mtype, self.values(A), single)
         else:
             self.upper = None

@@ -50,7 +50,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components, maximum_bipartite_matching
 
 from ..errors import SolverError
-from ..mechanics.linear_solver import MKLPardiso
+from ..mechanics.linear_solver import MKLPardiso, transpose_order, upper_triangle
 
 log = logging.getLogger(__name__)
 
@@ -135,7 +135,6 @@ class _JacobianPattern:
     MAX_REST = 64
 
     def __init__(self, indptr, indices, size):
-        self.size = size
         pattern = sp.csr_matrix((np.ones(len(indices)), indices, indptr), shape=(size, size))
         match = maximum_bipartite_matching(pattern, perm_type="column")
         core_rows = np.arange(size)
@@ -160,15 +159,12 @@ class _JacobianPattern:
         self.orderings: dict[int, np.ndarray] = {}
 
     def _symmetric_pattern(self, core) -> bool:
-        rows = np.repeat(np.arange(core.shape[0]), np.diff(core.indptr))
-        t = core.T.tocsr()
-        t.sort_indices()
-        if not (np.array_equal(t.indptr, core.indptr) and np.array_equal(t.indices, core.indices)):
+        mirror = transpose_order(core.indptr, core.indices)
+        if mirror is None:
             return False
-        self.mirror = np.lexsort((rows, core.indices)).astype(np.int32)  # core entries in transpose order
-        upper = core.indices >= rows
-        self.upper = np.flatnonzero(upper).astype(np.int32)
-        self.upper_indptr = np.concatenate([[0], np.cumsum(np.bincount(rows[upper], minlength=core.shape[0]))])
+        self.mirror = mirror.astype(np.int32)
+        upper, self.upper_indptr = upper_triangle(core.indptr, core.indices)
+        self.upper = upper.astype(np.int32)
         self.upper_indices = self.core_indices[self.upper]
         return True
 
@@ -191,9 +187,7 @@ class _JacobianPattern:
     @staticmethod
     def shared(indptr, indices, size, patterns: dict) -> "_JacobianPattern":
         """The analysis of this pattern from ``patterns`` (pattern digest -> analysis), made if missing."""
-        digest = hashlib.sha1(indptr.tobytes())
-        digest.update(indices.tobytes())
-        key = (size, digest.hexdigest())
+        key = (size, _digest(indptr, indices))
         if key not in patterns:
             patterns[key] = _JacobianPattern(indptr, indices, size)
         return patterns[key]
@@ -210,22 +204,18 @@ class _JacobianFactor:
 
     def __init__(self, indptr, indices, pos, size, patterns: dict):
         pattern = self.pattern = _JacobianPattern.shared(indptr, indices, size, patterns)
-        self.size = size
         self.rc, self.cc, self.rr, self.cr = pattern.rc, pattern.cc, pattern.rr, pattern.cr
-        # positions in IPOPT's values (int32: held for every state) of the core, and of its upper triangle
-        # and mirror entries where its pattern is symmetric; of the dense parts
+        # positions in IPOPT's values (int32: held for every state) of the core, and of its mirror entries
+        # where its pattern is symmetric; of the dense parts
         self.core_a = pos[pattern.core_entries]
         self.symmetric = pattern.symmetric
         if self.symmetric:
-            self.upper_a, self.mirror_a = self.core_a[pattern.upper], self.core_a[pattern.mirror]
+            self.mirror_a = self.core_a[pattern.mirror]
         self.dense = {name: (flat, pos[entries], shape) for name, (flat, entries, shape) in pattern.dense.items()}
         self.solver: MKLPardiso | None = None
 
-    def _dense(self, data, name) -> np.ndarray:
-        flat, pos, shape = self.dense[name]
-        out = np.zeros(shape[0] * shape[1])
-        out[flat] = data[pos]
-        return out.reshape(shape)
+    def _dense(self, a, name) -> np.ndarray:
+        return _scatter_dense(a, *self.dense[name])
 
     def factorize(self, a: np.ndarray, g: np.ndarray) -> np.ndarray | None:
         """Factorise J at IPOPT's values ``a`` and return J^{-1} g (None if J is numerically singular).
@@ -233,11 +223,10 @@ class _JacobianFactor:
         The core solve for the Schur complement Z of the rest shares one call with ``g``; its transposed
         counterpart shares the first :meth:`solve_transpose` call.
         """
-        if self.symmetric:
-            core = a[self.core_a]
-            if np.any(np.abs(core - a[self.mirror_a]) > 1e-12 * np.abs(core).max()):
-                self.symmetric, self.solver = False, None  # not a symmetric core after all: LU from here on
-        values = a[self.upper_a] if self.symmetric else a[self.core_a]
+        core = a[self.core_a]
+        if self.symmetric and np.any(np.abs(core - a[self.mirror_a]) > 1e-12 * np.abs(core).max()):
+            self.symmetric, self.solver = False, None  # not a symmetric core after all: LU from here on
+        values = core[self.pattern.upper] if self.symmetric else core
         if self.solver is None:
             self.solver = self.pattern.solver(-2 if self.symmetric else 11, values)
         self.solver.factorize(values)
@@ -319,15 +308,10 @@ class _StateBlock:
         self.n_global = n_global
         self.X = self.Y = None  # B_k^{-1} C_k, variable and constraint halves
 
-    def coupling(self, a: np.ndarray, rows: int, flat, pos) -> np.ndarray:
-        C = np.zeros(rows * self.n_global)
-        C[flat] = a[pos]
-        return C.reshape(rows, self.n_global)
-
     def factorize(self, a: np.ndarray) -> bool:
         nv, nc = len(self.var_nodes), len(self.con_nodes)
-        self.Hm = self.coupling(a, nv, self.Hm_flat, self.Hm_pos)
-        self.Jm = self.coupling(a, nc, self.Jm_flat, self.Jm_pos)
+        self.Hm = _scatter_dense(a, self.Hm_flat, self.Hm_pos, (nv, self.n_global))
+        self.Jm = _scatter_dense(a, self.Jm_flat, self.Jm_pos, (nc, self.n_global))
         X = self.J.factorize(a, self.Jm)
         if X is None:
             return False
@@ -367,9 +351,7 @@ class _System:
     @staticmethod
     def signature_of(n: int, ia: np.ndarray, ja: np.ndarray) -> tuple:
         """The sparsity pattern's identity (size, entries and a digest of IPOPT's CSR arrays)."""
-        digest = hashlib.sha1(ia.tobytes())
-        digest.update(ja.tobytes())
-        return n, len(ja), digest.hexdigest()
+        return n, len(ja), _digest(ia, ja)
 
     @property
     def structure(self) -> dict:
@@ -532,6 +514,21 @@ def _release_free_memory() -> None:
         pass
 
 
+def _digest(*arrays: np.ndarray) -> str:
+    """A digest of the arrays' bytes: the identity of a sparsity pattern."""
+    digest = hashlib.sha1()
+    for arr in arrays:
+        digest.update(arr.tobytes())
+    return digest.hexdigest()
+
+
+def _scatter_dense(a: np.ndarray, flat: np.ndarray, pos: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """The dense matrix of ``shape`` with a[pos] at the row-major flat indices ``flat``, zeros elsewhere."""
+    out = np.zeros(shape[0] * shape[1])
+    out[flat] = a[pos]
+    return out.reshape(shape)
+
+
 def _csr_positions(r, c, pos, size) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(indptr, indices, positions in a) of the CSR matrix with entries a[pos] at (r, c)."""
     A = sp.csr_matrix((pos.astype(np.float64) + 1.0, (r, c)), shape=(size, size))
@@ -552,7 +549,7 @@ class BlockEliminationKKT:
         self.n_constraints = int(n_constraints)
         self.global_variables = np.asarray(global_variables, dtype=np.int64)
         self.systems: dict[int, _System] = {}
-        self.released: dict[tuple, _System] = {}  # pattern -> analysis of an earlier solve, for the next one
+        self.released: _System | None = None  # the analysis of the last solve, for the next one
         self.counts: dict = {}
         self._reset_counts()
         self.error: BaseException | None = None
@@ -599,7 +596,7 @@ class BlockEliminationKKT:
         if phase == -1 or phase == 0:
             released = self.systems.pop(key, None)
             if released is not None:
-                self.released = {released.signature: released}
+                self.released = released
             return _OK
         if phase in (11, 12, 13):
             if key == 0:
@@ -609,13 +606,13 @@ class BlockEliminationKKT:
                 pt[0] = key
             iav = np.ctypeslib.as_array(ia, shape=(n + 1,))
             jav = np.ctypeslib.as_array(ja, shape=(int(iav[-1]) - 1,))
-            signature = _System.signature_of(n, iav, jav)
-            if signature in self.released:
-                system = self.systems[key] = self.released.pop(signature)
+            released, self.released = self.released, None
+            if released is not None and released.signature == _System.signature_of(n, iav, jav):
+                self.systems[key] = released
                 self.counts["reused_analyses"] += 1
-                self.counts.update(system.structure)
+                self.counts.update(released.structure)
             else:
-                self.released.clear()
+                del released  # its factors go before the new analysis allocates
                 self.systems[key] = _System(self, n, iav, jav)
                 _release_free_memory()
         system = self.systems[key]
