@@ -121,6 +121,27 @@ def test_batch_jacobian_and_hessian_match_central_differences(case, request):
         assert np.abs(fd_H - H @ d).max() <= 1e-6 * np.abs(H @ d).max()
 
 
+@pytest.mark.parametrize("case", ["lv_case", "shear_case"])
+def test_states_in_groups_give_the_matrices_of_one_group(case, request, monkeypatch):
+    """One state per kernel call (groups of ``CHUNK_POINTS``) against all states in one call."""
+    import cardiac_nlp.mechanics.state_batch as state_batch
+
+    _, batch, W, M, _ = request.getfixturevalue(case)
+    lam = np.random.default_rng(4).standard_normal((batch.K, batch.n_free))
+    Lam = batch.multipliers(lam, np.ones(batch.n_functionals))
+    monkeypatch.setattr(state_batch, "CHUNK_POINTS", 10 ** 9)
+    batch._cache_key = None
+    assert len(batch._state_groups()) == 1
+    J1, H1 = batch.jacobian(W, M), batch.hessian(W, M, Lam)
+    monkeypatch.setattr(state_batch, "CHUNK_POINTS", 1)
+    batch._cache_key = None
+    assert len(batch._state_groups()) == batch.K
+    J2, H2 = batch.jacobian(W, M), batch.hessian(W, M, Lam)
+    assert J2.size == J1.size and H2.size == H1.size and batch.functional_jacobian(W, M).size
+    assert np.abs(J2 - J1).max() <= 1e-14 * np.abs(J1).max()
+    assert np.abs(H2 - H1).max() <= 1e-14 * np.abs(H1).max()
+
+
 def test_functionals_are_the_consistent_reactions(shear_case):
     sm, batch, W, M, e = shear_case
     pb = batch.problem

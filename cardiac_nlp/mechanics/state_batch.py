@@ -39,6 +39,11 @@ from ..fem.geometry import FacetQuadrature
 from . import forms
 from .problem import Inputs, MechanicsProblem
 
+#: quadrature points per kernel call of the Jacobian and the Hessian: the states go through in groups of about
+#: this many points, so the point tangents and element matrices of all K states never exist at once (at
+#: N = 3 of the shear cube, 60 states: 90 MB of element matrices per group of all states)
+CHUNK_POINTS = 5_000
+
 #: Levi-Civita symbol eps[i, k, j]
 _LEVI_CIVITA = np.zeros((3, 3, 3))
 for _i, _k, _j in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
@@ -209,17 +214,11 @@ class StateBatch:
 
         nf = self.n_free
         self.n_columns = K * nf + K * n_m
-        k = np.arange(K)[:, None]
-        eq_rows = (k * nf + r1[None, :]).ravel()
-        eq_cols = self._global_columns(c1[None, :], k).ravel()
+        # one state's coordinates; the batch's are built from them on request (:meth:`jacobian_structure`)
+        self._jac_local = (r1, c1)
+        self._hess_local = (hr, hc)
         #: the first ``n_eq_entries`` Jacobian entries are the free rows', the rest the functionals'
-        self.n_eq_entries = eq_rows.size
-        hrows = self._global_columns(hr[None, :], k).ravel()
-        hcols = self._global_columns(hc[None, :], k).ravel()
-        # lower triangle: m columns of state k come after all states' w
-        self.hessian_rows = compact_index(np.maximum(hrows, hcols), self.n_columns)
-        self.hessian_cols = compact_index(np.minimum(hrows, hcols), self.n_columns)
-        del hrows, hcols
+        self.n_eq_entries = K * r1.size
 
         # functionals: their support cells and facets, one assembler for all of them
         self.n_functionals = len(functionals)
@@ -256,8 +255,32 @@ class StateBatch:
         else:
             self._fun_rows = self._fun_cols = np.zeros(0, np.int64)
         self.n_rows = K * nf + self.n_functionals
-        self.jacobian_rows = compact_index(np.concatenate([eq_rows, self._fun_rows]), self.n_rows)
-        self.jacobian_cols = compact_index(np.concatenate([eq_cols, self._fun_cols]), self.n_columns)
+
+    def equality_structure(self) -> tuple[np.ndarray, np.ndarray]:
+        """(rows, cols) of the free rows' Jacobian entries, state after state (built on each call)."""
+        r1, c1 = self._jac_local
+        k = np.arange(self.K)[:, None]
+        return (compact_index((k * self.n_free + r1[None, :]).ravel(), self.n_rows),
+                compact_index(self._global_columns(c1[None, :], k).ravel(), self.n_columns))
+
+    def functional_structure(self) -> tuple[np.ndarray, np.ndarray]:
+        """(rows, cols) of the functionals' Jacobian entries."""
+        return compact_index(self._fun_rows, self.n_rows), compact_index(self._fun_cols, self.n_columns)
+
+    def jacobian_structure(self) -> tuple[np.ndarray, np.ndarray]:
+        """(rows, cols) of :meth:`jacobian` (built on each call: a batch of many states holds one state's)."""
+        (er, ec), (fr, fc) = self.equality_structure(), self.functional_structure()
+        return np.concatenate([er, fr]), np.concatenate([ec, fc])
+
+    def hessian_structure(self) -> tuple[np.ndarray, np.ndarray]:
+        """(rows, cols), rows >= cols, of :meth:`hessian` (built on each call)."""
+        hr, hc = self._hess_local
+        k = np.arange(self.K)[:, None]
+        hrows = self._global_columns(hr[None, :], k).ravel()
+        hcols = self._global_columns(hc[None, :], k).ravel()
+        # lower triangle: m columns of state k come after all states' w
+        return (compact_index(np.maximum(hrows, hcols), self.n_columns),
+                compact_index(np.minimum(hrows, hcols), self.n_columns))
 
     @staticmethod
     def _assemble(asm: SparseAssembler, element_matrices: list) -> np.ndarray:
@@ -311,7 +334,7 @@ class StateBatch:
         return W.tobytes() + M.tobytes()
 
     def _evaluate(self, W, M, need: str) -> dict:
-        """Kernel results at (W, M), cached for the last point: ``need`` is "points", "stress" or "tangent"."""
+        """Point states at (W, M), and with ``need="stress"`` the stresses, cached for the last point."""
         W = np.ascontiguousarray(W, float).reshape(self.K, self.n_dofs)
         M = np.ascontiguousarray(M, float).reshape(self.K, self.n_m)
         key = self._key(W, M)
@@ -324,12 +347,19 @@ class StateBatch:
         if need == "stress" and "P" not in c:
             c["P"], c["Jm1"], c["cof"] = kern.stress(c["F"], c["p"], self._fib, c["fields"])
             self.stats["kernel_points"] += c["F"].shape[0]
-        if need == "tangent" and "A" not in c:
-            c["P"], c["Jm1"], c["cof"], c["A"] = kern.tangent(c["F"], c["p"], self._fib, c["fields"])
-            dPdm = kern.field_derivatives(c["F"], c["p"], self._fib, c["fields"])
-            c["dPdm"] = dPdm if self._all_controls else dPdm[..., self._control_columns]
-            self.stats["kernel_points"] += 2 * c["F"].shape[0]
         return c
+
+    def _state_groups(self) -> list[range]:
+        """The states in groups of about ``CHUNK_POINTS`` quadrature points (at least one state each)."""
+        per = max(1, CHUNK_POINTS // (self.nc * self.nq))
+        return [range(k, min(k + per, self.K)) for k in range(0, self.K, per)]
+
+    def _group_points(self, c: dict, group: range) -> tuple:
+        """(F, p, fibres, fields) at the points of the states in ``group``, and their cells' slice."""
+        npt = self.nc * self.nq
+        pts = slice(group.start * npt, group.stop * npt)
+        return (c["F"][pts], c["p"][pts], self._fib[pts], c["fields"][pts]), \
+            slice(group.start * self.nc, group.stop * self.nc)
 
     # ------------------------------------------------------------------ values
     def residuals(self, W, M) -> np.ndarray:
@@ -369,14 +399,14 @@ class StateBatch:
         return self._E @ self.residuals(W, M).reshape(-1)
 
     # ------------------------------------------------------------------ Jacobian
-    def _control_rows(self, point_derivative) -> np.ndarray:
+    def _control_rows(self, point_derivative, K: int) -> np.ndarray:
         """(K*nc, 30, n_local_m): sum_q dx dN_aJ D_iJ,j basis_jb of per-point derivatives D (n, 3, 3, n_ctrl)
-        (the element form of :func:`~.forms.field_rows` summed against the control basis)."""
-        K, nc, nq = self.K, self.nc, self.nq
+        of K states (the element form of :func:`~.forms.field_rows` summed against the control basis)."""
+        nc, nq = self.nc, self.nq
         n_loc = self._m_local.shape[1]
         if not self.fields:
             return np.zeros((K * nc, 30, 0))
-        D = point_derivative.reshape(K, nc, nq, 3, 3, -1) * self._dx.reshape(K, nc, nq, 1, 1, 1)
+        D = point_derivative.reshape(K, nc, nq, 3, 3, -1) * self._dx[:K * nc].reshape(K, nc, nq, 1, 1, 1)
         D = D.transpose(0, 1, 2, 4, 3, 5)  # [k, c, q, J, i, j]
         if self._constant_controls:  # basis = identity
             B = np.ascontiguousarray(D).reshape(K, nc, nq * 3, 3 * n_loc)
@@ -387,45 +417,73 @@ class StateBatch:
         return rows.reshape(K * nc, 30, n_loc)
 
     def jacobian(self, W, M) -> np.ndarray:
-        """Jacobian values in (:attr:`jacobian_rows`, :attr:`jacobian_cols`) order."""
-        c = self._evaluate(W, M, "tangent")
-        if "J" in c:
-            return c["J"]
-        K, nc = self.K, self.nc
-        Ke = forms.tangent_blocks(self._dN, self._dx, self._N1, c["A"], c["cof"])  # (K*nc, 34, 34)
-        Km = self._control_rows(c["dPdm"])  # (K*nc, 30, n_loc)
-        Wm = c["W"]
-        u = Wm[:, :self.n_u].reshape(K, -1, 3)
-        X = self.problem.space.p2.node_coords
-        facet_K = []
-        for f in self._pressure:
-            x = (X[f.nodes][None] + u[:, f.nodes]).reshape(-1, 6, 3)
-            Kf = forms.follower_pressure(f.quad, x, 1.0, True)[1].reshape(K, -1, 18, 18)
-            facet_K.append(Kf * f.values[:, None, None, None])
-        for f in self._springs:
-            facet_K.append(f.mass[None] * f.values[:, None, None, None])
-        data = [self._assemble(self._jac_asm, [Ke[k * nc:(k + 1) * nc]] + [fk[k] for fk in facet_K]
-                               + [Km[k * nc:(k + 1) * nc]]) for k in range(K)]
-        if self._functionals:
-            data.append(self._functional_jacobian(Ke, Km, facet_K))
-        c["J"] = np.concatenate(data)
-        self.stats["jacobians"] += 1
-        return c["J"]
+        """Jacobian values in :meth:`jacobian_structure` order."""
+        return np.concatenate([self.equality_jacobian(W, M), self.functional_jacobian(W, M)])
 
-    def _functional_jacobian(self, Ke, Km, facet_K) -> np.ndarray:
-        nc = self.nc
-        entries = []
-        for state, e, cells, facets in self._functionals:
-            ke = Ke[state * nc + cells]
-            entries.append(np.einsum("ca,cab->cb", e[self._cd[cells]], ke))
-            for f, fk, ids in zip(self._pressure + self._springs, facet_K, facets):
-                entries.append(np.einsum("fa,fab->fb", e[f.dofs[ids]], fk[state][ids]))
-            entries.append(np.einsum("ca,cab->cb", e[self._cd[cells, :30]], Km[state * nc + cells]))
-        return self._assemble(self._fun_asm, entries)
+    def equality_jacobian(self, W, M) -> np.ndarray:
+        """The values of the free rows' entries: the first :attr:`n_eq_entries` of :meth:`jacobian`."""
+        return self._jacobian(W, M)
+
+    def functional_jacobian(self, W, M) -> np.ndarray:
+        """The values of the functionals' entries: the rest of :meth:`jacobian` (cached for the last point)."""
+        c = self._evaluate(W, M, "points")
+        if "J_fun" not in c:
+            self._jacobian(W, M)
+        return c["J_fun"]
+
+    def _jacobian(self, W, M) -> np.ndarray:
+        """The free rows' Jacobian values, computed group of states by group (``_state_groups``); the
+        functionals' values go to the cache."""
+        c = self._evaluate(W, M, "points")
+        kern = self.problem.kernels
+        per = self._jac_asm.nnz
+        eq = np.empty(self.n_eq_entries)
+        u = c["W"][:, :self.n_u].reshape(self.K, -1, 3)
+        X = self.problem.space.p2.node_coords
+        functional_entries: list = [None] * len(self._functionals)
+        for group in self._state_groups():
+            points, cells = self._group_points(c, group)
+            _, _, cof, A = kern.tangent(*points)
+            dPdm = kern.field_derivatives(*points)
+            if not self._all_controls:
+                dPdm = dPdm[..., self._control_columns]
+            self.stats["kernel_points"] += 2 * points[0].shape[0]
+            Ke = forms.tangent_blocks(self._dN[cells], self._dx[cells], self._N1, A, cof)  # (n*nc, 34, 34)
+            del A
+            Km = self._control_rows(dPdm, len(group))  # (n*nc, 30, n_loc)
+            facet_K = []
+            for f in self._pressure:
+                x = (X[f.nodes][None] + u[group.start:group.stop, f.nodes]).reshape(-1, 6, 3)
+                Kf = forms.follower_pressure(f.quad, x, 1.0, True)[1].reshape(len(group), -1, 18, 18)
+                facet_K.append(Kf * f.values[group.start:group.stop, None, None, None])
+            for f in self._springs:
+                facet_K.append(f.mass[None] * f.values[group.start:group.stop, None, None, None])
+            nc = self.nc
+            for i, k in enumerate(group):
+                s = slice(i * nc, (i + 1) * nc)
+                eq[k * per:(k + 1) * per] = self._assemble(self._jac_asm, [Ke[s]] + [fk[i] for fk in facet_K]
+                                                           + [Km[s]])
+            for o, functional in enumerate(self._functionals):
+                if functional[0] in group:
+                    functional_entries[o] = self._functional_entries(functional, group, Ke, Km, facet_K)
+        c["J_fun"] = (self._assemble(self._fun_asm, [e for entries in functional_entries for e in entries])
+                      if self._functionals else np.zeros(0))
+        self.stats["jacobians"] += 1
+        return eq
+
+    def _functional_entries(self, functional, group: range, Ke, Km, facet_K) -> list:
+        """Element entries of e_o^T dR/d(w, m) of one functional from its state's group's element matrices."""
+        state, e, cells, facets = functional
+        at = (state - group.start) * self.nc + cells
+        entries = [np.einsum("ca,cab->cb", e[self._cd[cells]], Ke[at])]
+        for f, fk, ids in zip(self._pressure + self._springs, facet_K, facets):
+            entries.append(np.einsum("fa,fab->fb", e[f.dofs[ids]], fk[state - group.start][ids]))
+        entries.append(np.einsum("ca,cab->cb", e[self._cd[cells, :30]], Km[at]))
+        return entries
 
     def jacobian_matrix(self, W, M) -> sp.csr_matrix:
         """The Jacobian as a sparse (:attr:`n_rows`, :attr:`n_columns`) matrix (tests, diagnostics)."""
-        return sp.csr_matrix((self.jacobian(W, M), (self.jacobian_rows, self.jacobian_cols)),
+        return sp.csr_matrix((self.jacobian(W, M), self.jacobian_structure()),
                              shape=(self.n_rows, self.n_columns))
 
     # ------------------------------------------------------------------ Hessian
@@ -440,41 +498,48 @@ class StateBatch:
 
     def hessian(self, W, M, Lam) -> np.ndarray:
         """Lower-triangle values of  sum_k Hess_{(w_F,k, m_k)} Lambda_k^T R(w_k, m_k)  in
-        (:attr:`hessian_rows`, :attr:`hessian_cols`) order; ``Lam`` (K, n_dofs) from :meth:`multipliers`."""
+        :meth:`hessian_structure` order; ``Lam`` (K, n_dofs) from :meth:`multipliers`.
+        Computed group of states by group (``_state_groups``)."""
         c = self._evaluate(W, M, "points")
-        K, nc = self.K, self.nc
+        K, nc, npt = self.K, self.nc, self.nc * self.nq
         Lam = np.asarray(Lam, float).reshape(K, self.n_dofs)
         lam_u = Lam[:, :self.n_u].reshape(K, -1, 3)
         G = self._gradients(lam_u)
         mu = self._p1_points(Lam[:, self.n_u:])
-        HFF, HFp, HFm, Hmm = self.problem.kernels.lagrangian_hessian(c["F"], c["p"], self._fib, c["fields"], G, mu)
-        self.stats["kernel_points"] += c["F"].shape[0]
-        He = forms.tangent_blocks(self._dN, self._dx, self._N1, HFF, HFp)  # (K*nc, 34, 34)
         ctrl = self._control_columns
-        if not self._all_controls:
-            HFm, Hmm = HFm[..., ctrl], Hmm[:, ctrl][:, :, ctrl]
-        Hum = self._control_rows(HFm)  # (K*nc, 30, n_loc)
-        Hmm_e = self._control_block(Hmm)
-        facet_H = []
-        for f in self._pressure:
-            Hf = follower_pressure_hessian(f.quad, lam_u[:, f.nodes].reshape(-1, 6, 3)).reshape(K, -1, 18, 18)
-            facet_H.append(Hf * f.values[:, None, None, None])
-        out = []
-        for k in range(K):
-            s = slice(k * nc, (k + 1) * nc)
-            blocks = [He[s]] + [fh[k] for fh in facet_H] + [Hum[s], Hum[s].transpose(0, 2, 1), Hmm_e[s]]
-            out.append(self._assemble(self._hess_asm, blocks)[self._hess_lower])
+        per = int(np.count_nonzero(self._hess_lower))
+        out = np.empty(K * per)
+        for group in self._state_groups():
+            points, cells = self._group_points(c, group)
+            pts = slice(group.start * npt, group.stop * npt)
+            HFF, HFp, HFm, Hmm = self.problem.kernels.lagrangian_hessian(*points, G[pts], mu[pts])
+            self.stats["kernel_points"] += points[0].shape[0]
+            He = forms.tangent_blocks(self._dN[cells], self._dx[cells], self._N1, HFF, HFp)  # (n*nc, 34, 34)
+            del HFF
+            if not self._all_controls:
+                HFm, Hmm = HFm[..., ctrl], Hmm[:, ctrl][:, :, ctrl]
+            Hum = self._control_rows(HFm, len(group))  # (n*nc, 30, n_loc)
+            Hmm_e = self._control_block(Hmm, len(group))
+            facet_H = []
+            for f in self._pressure:
+                lam_f = lam_u[group.start:group.stop, f.nodes].reshape(-1, 6, 3)
+                Hf = follower_pressure_hessian(f.quad, lam_f).reshape(len(group), -1, 18, 18)
+                facet_H.append(Hf * f.values[group.start:group.stop, None, None, None])
+            for i, k in enumerate(group):
+                s = slice(i * nc, (i + 1) * nc)
+                blocks = [He[s]] + [fh[i] for fh in facet_H] + [Hum[s], Hum[s].transpose(0, 2, 1), Hmm_e[s]]
+                out[k * per:(k + 1) * per] = self._assemble(self._hess_asm, blocks)[self._hess_lower]
         self.stats["hessians"] += 1
-        return np.concatenate(out)
+        return out
 
-    def _control_block(self, Hmm) -> np.ndarray:
-        """(K*nc, n_loc, n_loc): sum_q dx basis_q^T Hmm_q basis_q per cell."""
-        Kc = self.K * self.nc
+    def _control_block(self, Hmm, K: int) -> np.ndarray:
+        """(K*nc, n_loc, n_loc): sum_q dx basis_q^T Hmm_q basis_q per cell, of K states."""
+        Kc = K * self.nc
         n_loc = self._m_local.shape[1]
         if not self.fields:
             return np.zeros((Kc, 0, 0))
         nj = len(self.fields)
-        H = Hmm.reshape(Kc, self.nq, nj, nj) * self._dx[:, :, None, None]
+        H = Hmm.reshape(Kc, self.nq, nj, nj) * self._dx[:Kc, :, None, None]
         B = self._m_basis  # (nq, nj, n_loc)
         HB = np.matmul(H, B[None])  # (Kc, nq, nj, n_loc)
         BT = B.transpose(0, 2, 1)[None]  # (1, nq, n_loc, nj)
@@ -482,7 +547,7 @@ class StateBatch:
 
     def hessian_matrix(self, W, M, Lam) -> sp.csr_matrix:
         """The full symmetric Hessian as a sparse matrix (tests, diagnostics)."""
-        L = sp.csr_matrix((self.hessian(W, M, Lam), (self.hessian_rows, self.hessian_cols)),
+        L = sp.csr_matrix((self.hessian(W, M, Lam), self.hessian_structure()),
                           shape=(self.n_columns,) * 2)
         return (L + L.T - sp.diags(L.diagonal())).tocsr()
 

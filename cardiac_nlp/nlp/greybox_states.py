@@ -248,18 +248,16 @@ class EquilibriumGreyBox(ExternalGreyBoxModel):
         free = pb.free
         self.colmap = compact_index(np.concatenate([(np.arange(K)[:, None] * n_dofs + free[None, :]).ravel(),
                                                     m_index.ravel()]), self.n_in)
-        n_eq_entries = batch.n_eq_entries
-        self._jac_eq = (batch.jacobian_rows[:n_eq_entries], self.colmap[batch.jacobian_cols[:n_eq_entries]])
-        self._n_eq_entries = n_eq_entries
+        self._n_eq_entries = batch.n_eq_entries
         # outputs: reactions are the batch's functionals (in order), volumes are evaluated here
         self.outputs = builder.outputs
         reaction_rank = {}
         for i, o in enumerate(self.outputs):
             if o.kind == "reaction":
                 reaction_rank[len(reaction_rank)] = i
-        fun_rows = batch.jacobian_rows[n_eq_entries:] - K * nf
-        out_rows = [compact_index([reaction_rank[r] for r in fun_rows.tolist()], len(self.outputs))]
-        out_cols = [self.colmap[batch.jacobian_cols[n_eq_entries:]]]
+        fun_rows, fun_cols = batch.functional_structure()
+        out_rows = [compact_index([reaction_rank[r] for r in (fun_rows - K * nf).tolist()], len(self.outputs))]
+        out_cols = [self.colmap[fun_cols]]
         self._volumes = []
         free_mask = pb.free_mask
         for i, o in enumerate(self.outputs):
@@ -277,24 +275,30 @@ class EquilibriumGreyBox(ExternalGreyBoxModel):
             out_rows.append(compact_index(np.full(dofs.size, i), len(self.outputs)))
             out_cols.append(compact_index(base + dofs, self.n_in))
         self._jac_out = (np.concatenate(out_rows), np.concatenate(out_cols))
-        hr, hc = self.colmap[batch.hessian_rows], self.colmap[batch.hessian_cols]
-        rows = [np.maximum(hr, hc)] + [compact_index(v[5], self.n_in) for v in self._volumes]
-        cols = [np.minimum(hr, hc)] + [compact_index(v[6], self.n_in) for v in self._volumes]
-        del hr, hc
-        self._hess = (np.concatenate(rows), np.concatenate(cols))
         self._u = np.zeros(self.n_in)
         self._lam_eq = np.zeros(K * nf)
         self._lam_out = np.zeros(len(self.outputs))
         self.stats = {"evaluations": 0, "jacobians": 0, "hessians": 0}
 
     # -- structures (read by the bridge instead of evaluating at the start) ---------------------------
+    # (built on each call from the batch's one-state pattern: the bridge asks once per solve, and a model of
+    # many states does not hold millions of coordinates beside the solver's copy)
+    def _equality_structure(self):
+        rows, cols = self.batch.equality_structure()
+        return rows, self.colmap[cols]
+
     def jacobian_structure(self):
         """((equality rows, cols), (output rows, cols)) over the inputs."""
-        return self._jac_eq, self._jac_out
+        return self._equality_structure(), self._jac_out
 
     def hessian_structure(self):
         """(rows, cols) of :meth:`evaluate_hessian_lagrangian`, lower triangle over the inputs."""
-        return self._hess
+        hr, hc = self.batch.hessian_structure()
+        hr, hc = self.colmap[hr], self.colmap[hc]
+        rows = [np.maximum(hr, hc)] + [compact_index(v[5], self.n_in) for v in self._volumes]
+        cols = [np.minimum(hr, hc)] + [compact_index(v[6], self.n_in) for v in self._volumes]
+        del hr, hc
+        return np.concatenate(rows), np.concatenate(cols)
 
     # -- Pyomo grey-box interface ----------------------------------------------------------------------
     def input_names(self):
@@ -335,20 +339,21 @@ class EquilibriumGreyBox(ExternalGreyBoxModel):
             out[i] = o.volume.value(W[o.state])
         return out
 
-    def evaluate_jacobian_equality_constraints(self):
+    def jacobian_equality_values(self):
+        """The values of :meth:`evaluate_jacobian_equality_constraints` in the declared order."""
         self.stats["jacobians"] += 1
-        data = self.batch.jacobian(*self._states())[:self._n_eq_entries]
-        return sp.coo_matrix((data, self._jac_eq), shape=(self.batch.K * self.batch.n_free, self.n_in))
+        return self.batch.equality_jacobian(*self._states())
 
-    def evaluate_jacobian_outputs(self):
+    def jacobian_output_values(self):
+        """The values of :meth:`evaluate_jacobian_outputs` in the declared order."""
         W, M = self._states()
-        parts = [self.batch.jacobian(W, M)[self._n_eq_entries:]]
+        parts = [self.batch.functional_jacobian(W, M)]
         for _, o, dofs, *_ in self._volumes:
             parts.append(o.volume.gradient(W[o.state])[dofs])
-        return sp.coo_matrix((np.concatenate(parts), self._jac_out), shape=(len(self.outputs), self.n_in))
+        return np.concatenate(parts)
 
-    def evaluate_hessian_lagrangian(self):
-        """sum_i lam_eq,i Hess c_i + sum_o lam_out,o Hess h_o over the inputs (lower triangle)."""
+    def hessian_lagrangian_values(self):
+        """The values of :meth:`evaluate_hessian_lagrangian` in the declared order."""
         self.stats["hessians"] += 1
         W, M = self._states()
         b = self.batch
@@ -357,7 +362,19 @@ class EquilibriumGreyBox(ExternalGreyBoxModel):
         parts = [b.hessian(W, M, Lam)]
         for i, o, _, asm, lower, _, _ in self._volumes:
             parts.append(self._lam_out[i] * asm.matrix(o.volume.hessian_blocks(W[o.state])).data[lower])
-        return sp.coo_matrix((np.concatenate(parts), self._hess), shape=(self.n_in, self.n_in))
+        return np.concatenate(parts)
+
+    def evaluate_jacobian_equality_constraints(self):
+        return sp.coo_matrix((self.jacobian_equality_values(), self._equality_structure()),
+                             shape=(self.batch.K * self.batch.n_free, self.n_in))
+
+    def evaluate_jacobian_outputs(self):
+        return sp.coo_matrix((self.jacobian_output_values(), self._jac_out), shape=(len(self.outputs), self.n_in))
+
+    def evaluate_hessian_lagrangian(self):
+        """sum_i lam_eq,i Hess c_i + sum_o lam_out,o Hess h_o over the inputs (lower triangle)."""
+        return sp.coo_matrix((self.hessian_lagrangian_values(), self.hessian_structure()),
+                             shape=(self.n_in, self.n_in))
 
     def evaluate_hessian_equality_constraints(self):
         lam_out = self._lam_out

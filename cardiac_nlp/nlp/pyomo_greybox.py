@@ -19,7 +19,10 @@ Structures come from the model's optional ``jacobian_structure()`` (``((eq_rows,
 out_cols))`` over the inputs) and ``hessian_structure()`` (``(rows, cols)``, lower triangle) or else from one
 evaluation at the start point (Hessian with unit multipliers), and must stay fixed: later matrices with the
 same (row, col) arrays are used as they are, others are mapped entry by entry into the structure (an entry
-outside it is an error).  Fixed input variables are constants: their values are passed to the model and
+outside it is an error).  Declared structures are not held here but asked for again when the solver needs
+them (once per solve).  A model that declares its structures may also offer their values alone, in the
+declared order, without building matrices: ``jacobian_equality_values()``, ``jacobian_output_values()`` and
+``hessian_lagrangian_values()`` (after the multipliers are set); the bridge then uses those.  Fixed input variables are constants: their values are passed to the model and
 their columns dropped.
 """
 from __future__ import annotations
@@ -50,21 +53,22 @@ def _coo(matrix, shape) -> sp.coo_matrix:
     return m
 
 
-def _pattern(rows_cols, shape) -> "_FixedStructure":
-    rows, cols = (np.asarray(a) for a in rows_cols)
-    return _FixedStructure(rows, cols, shape[1])
+def _declared(provider, shape) -> "_FixedStructure":
+    """The structure a model declares: fetched from ``provider()`` -> (rows, cols) whenever it is needed."""
+    return _FixedStructure(None, None, shape[1], provider)
 
 
 class _FixedStructure:
     """Maps the entries of a model's COO matrices onto the structure seen at the start.
 
-    The (row, col) arrays are kept as given (a model's declared structure is not copied); the sorted keys
-    that map a differently ordered matrix are built on the first such matrix only, so a model returning its
-    declared order costs no index memory beyond its own arrays.
+    Either the (row, col) arrays taken from a matrix at the start, or a model's declared structure, which is
+    not held here but fetched from the model when needed (a model of many states builds its coordinates on
+    request).  The sorted keys that map a differently ordered matrix are built on the first such matrix only.
     """
 
-    def __init__(self, row, col, ncols: int):
-        self.row, self.col = row, col
+    def __init__(self, row, col, ncols: int, provider=None):
+        self._row, self._col = row, col
+        self._provider = provider
         self._ncols = ncols
         self._sorted = self._keys = None
         self.keep: np.ndarray | None = None  # entries whose columns are not fixed inputs (None: all)
@@ -73,13 +77,19 @@ class _FixedStructure:
     def of(cls, matrix: sp.coo_matrix) -> "_FixedStructure":
         return cls(np.asarray(matrix.row).copy(), np.asarray(matrix.col).copy(), matrix.shape[1])
 
+    def coordinates(self) -> tuple[np.ndarray, np.ndarray]:
+        if self._provider is None:
+            return self._row, self._col
+        return tuple(np.asarray(a) for a in self._provider())
+
     def data(self, matrix: sp.coo_matrix) -> np.ndarray:
         """``matrix``'s values in start-structure order (duplicates summed)."""
-        if matrix.row is self.row or (matrix.row.shape == self.row.shape and np.array_equal(matrix.row, self.row)
-                                      and np.array_equal(matrix.col, self.col)):
+        row, col = self.coordinates()
+        if matrix.row is row or (matrix.row.shape == row.shape and np.array_equal(matrix.row, row)
+                                 and np.array_equal(matrix.col, col)):
             return np.asarray(matrix.data, float)
         if self._keys is None:
-            keys = self.row.astype(np.int64) * self._ncols + self.col
+            keys = row.astype(np.int64) * self._ncols + col
             self._sorted = np.argsort(keys, kind="stable")
             self._keys = keys[self._sorted]
         keys = matrix.row.astype(np.int64) * self._ncols + matrix.col
@@ -88,7 +98,7 @@ class _FixedStructure:
         if keys.size and (self._keys.size == 0 or np.any(self._keys[pos] != keys)):
             raise InputError("a grey-box model changed its sparsity structure", field="ExternalGreyBoxModel",
                              fix="return every structurally non-zero entry (zeros included) at every call")
-        out = np.zeros(self.row.size)
+        out = np.zeros(row.size)
         np.add.at(out, self._sorted[pos], np.asarray(matrix.data, float))
         return out
 
@@ -148,58 +158,68 @@ class GreyBoxRows:
             row += n_eq + n_out
         self.row0 = row0
         self.n_rows = row - row0
-        self._jac_rows = self._jac_cols = None
-        self._hess_rows = self._hess_cols = None
 
     # -- structures --------------------------------------------------------------------------------
     def finalize(self, x0: np.ndarray) -> None:
         """Take the Jacobian and Hessian structures at the start point ``x0``."""
-        jr, jc, hr, hc = [], [], [], []
         self.read_fixed_values()
         for b in self.blocks:
             self._set_inputs(b, x0)
             n_in = len(b.inputs)
             keep_col = b.input_cols >= 0
-            declared = b.model.jacobian_structure() if hasattr(b.model, "jacobian_structure") else None
+            declared = hasattr(b.model, "jacobian_structure")
             if b.n_eq:
-                b.jac_eq = (_pattern(declared[0], (b.n_eq, n_in)) if declared is not None else _FixedStructure.of(
-                    _coo(b.model.evaluate_jacobian_equality_constraints(), (b.n_eq, n_in))))
-                b.jac_eq.keep = _kept(keep_col[b.jac_eq.col])
-                jr.append(b.row0 + _take(b.jac_eq.row, b.jac_eq.keep))
-                jc.append(b.input_cols[_take(b.jac_eq.col, b.jac_eq.keep)])
+                b.jac_eq = (_declared(lambda m=b.model: m.jacobian_structure()[0], (b.n_eq, n_in)) if declared
+                            else _FixedStructure.of(_coo(b.model.evaluate_jacobian_equality_constraints(),
+                                                         (b.n_eq, n_in))))
+                b.jac_eq.keep = _kept(keep_col[b.jac_eq.coordinates()[1]])
             if b.n_out:
-                b.jac_out = (_pattern(declared[1], (b.n_out, n_in)) if declared is not None else _FixedStructure.of(
-                    _coo(b.model.evaluate_jacobian_outputs(), (b.n_out, n_in))))
-                b.jac_out.keep = _kept(keep_col[b.jac_out.col])
-                jr.append(b.row0 + b.n_eq + _take(b.jac_out.row, b.jac_out.keep))
-                jc.append(b.input_cols[_take(b.jac_out.col, b.jac_out.keep)])
-                jr.append(compact_index(b.row0 + b.n_eq + np.arange(b.n_out), b.row0 + b.n_eq + b.n_out))
-                jc.append(b.output_cols)
+                b.jac_out = (_declared(lambda m=b.model: m.jacobian_structure()[1], (b.n_out, n_in)) if declared
+                             else _FixedStructure.of(_coo(b.model.evaluate_jacobian_outputs(), (b.n_out, n_in))))
+                b.jac_out.keep = _kept(keep_col[b.jac_out.coordinates()[1]])
             b.hess = []
             if hasattr(b.model, "hessian_structure") and hasattr(b.model, "evaluate_hessian_lagrangian"):
-                hessians = [("lagrangian", _pattern(b.model.hessian_structure(), (n_in, n_in)))]
+                hessians = [("lagrangian", _declared(b.model.hessian_structure, (n_in, n_in)))]
             else:
                 hessians = [(kind, _FixedStructure.of(_coo(H, (n_in, n_in))))
                             for kind, H in self._hessians(b, np.ones(b.n_eq), np.ones(b.n_out))]
             for kind, st in hessians:
                 b.hess.append((st, kind))
-                st.keep = _kept(keep_col[st.row] & keep_col[st.col])
-                r, c = b.input_cols[_take(st.row, st.keep)], b.input_cols[_take(st.col, st.keep)]
+                row, col = st.coordinates()
+                st.keep = _kept(keep_col[row] & keep_col[col])
+                del row, col
+
+    def jacobian_structure(self) -> tuple[np.ndarray, np.ndarray]:
+        """(rows, cols) of every Jacobian entry (built on each call: the caller hands them to the solver
+        once, and the blocks' own structures are not copied in between)."""
+        jr, jc = [], []
+        for b in self.blocks:
+            if b.n_eq:
+                row, col = b.jac_eq.coordinates()
+                jr.append(b.row0 + _take(row, b.jac_eq.keep))
+                jc.append(b.input_cols[_take(col, b.jac_eq.keep)])
+            if b.n_out:
+                row, col = b.jac_out.coordinates()
+                jr.append(b.row0 + b.n_eq + _take(row, b.jac_out.keep))
+                jc.append(b.input_cols[_take(col, b.jac_out.keep)])
+                jr.append(compact_index(b.row0 + b.n_eq + np.arange(b.n_out), b.row0 + b.n_eq + b.n_out))
+                jc.append(b.output_cols)
+        empty = np.zeros(0, dtype=np.int64)
+        return (np.concatenate(jr), np.concatenate(jc)) if jr else (empty, empty)
+
+    def hessian_structure(self) -> tuple[np.ndarray, np.ndarray]:
+        """(rows, cols) with rows >= cols of every Hessian entry (duplicates allowed; built on each call)."""
+        hr, hc = [], []
+        for b in self.blocks:
+            for st, _ in b.hess:
+                row, col = st.coordinates()
+                r, c = b.input_cols[_take(row, st.keep)], b.input_cols[_take(col, st.keep)]
+                del row, col
                 hr.append(np.maximum(r, c))
                 hc.append(np.minimum(r, c))
                 del r, c
         empty = np.zeros(0, dtype=np.int64)
-        self._jac_rows = np.concatenate(jr) if jr else empty
-        self._jac_cols = np.concatenate(jc) if jc else empty
-        self._hess_rows = np.concatenate(hr) if hr else empty
-        self._hess_cols = np.concatenate(hc) if hc else empty
-
-    def jacobian_structure(self) -> tuple[np.ndarray, np.ndarray]:
-        return self._jac_rows, self._jac_cols
-
-    def hessian_structure(self) -> tuple[np.ndarray, np.ndarray]:
-        """(rows, cols) with rows >= cols of every Hessian entry (duplicates allowed)."""
-        return self._hess_rows, self._hess_cols
+        return (np.concatenate(hr), np.concatenate(hc)) if hr else (empty, empty)
 
     # -- evaluation --------------------------------------------------------------------------------
     def read_fixed_values(self) -> None:
@@ -215,11 +235,15 @@ class GreyBoxRows:
         values[fixed] = fixed_values
         b.model.set_input_values(values)
 
-    def _hessians(self, b: _Block, lam_eq: np.ndarray, lam_out: np.ndarray):
+    @staticmethod
+    def _set_multipliers(b: _Block, lam_eq: np.ndarray, lam_out: np.ndarray) -> None:
         if b.n_eq:
             b.model.set_equality_constraint_multipliers(lam_eq)
         if b.n_out:
             b.model.set_output_constraint_multipliers(lam_out)
+
+    def _hessians(self, b: _Block, lam_eq: np.ndarray, lam_out: np.ndarray):
+        self._set_multipliers(b, lam_eq, lam_out)
         if hasattr(b.model, "evaluate_hessian_lagrangian"):
             return [("lagrangian", b.model.evaluate_hessian_lagrangian())]
         out = []
@@ -245,11 +269,18 @@ class GreyBoxRows:
         for b in self.blocks:
             self._set_inputs(b, x)
             if b.n_eq:
-                J = _coo(b.model.evaluate_jacobian_equality_constraints(), (b.n_eq, len(b.inputs)))
-                parts.append(_take(b.jac_eq.data(J), b.jac_eq.keep))
+                if hasattr(b.model, "jacobian_equality_values"):
+                    values = b.model.jacobian_equality_values()
+                else:
+                    values = b.jac_eq.data(_coo(b.model.evaluate_jacobian_equality_constraints(),
+                                                (b.n_eq, len(b.inputs))))
+                parts.append(_take(values, b.jac_eq.keep))
             if b.n_out:
-                J = _coo(b.model.evaluate_jacobian_outputs(), (b.n_out, len(b.inputs)))
-                parts.append(_take(b.jac_out.data(J), b.jac_out.keep))
+                if hasattr(b.model, "jacobian_output_values"):
+                    values = b.model.jacobian_output_values()
+                else:
+                    values = b.jac_out.data(_coo(b.model.evaluate_jacobian_outputs(), (b.n_out, len(b.inputs))))
+                parts.append(_take(values, b.jac_out.keep))
                 parts.append(-np.ones(b.n_out))
         return np.concatenate(parts) if parts else np.zeros(0)
 
@@ -261,6 +292,10 @@ class GreyBoxRows:
             r = b.row0 - self.row0
             lam_eq = np.asarray(lam[r:r + b.n_eq], float)
             lam_out = np.asarray(lam[r + b.n_eq:r + b.n_eq + b.n_out], float)
+            if len(b.hess) == 1 and b.hess[0][1] == "lagrangian" and hasattr(b.model, "hessian_lagrangian_values"):
+                self._set_multipliers(b, lam_eq, lam_out)
+                parts.append(_take(b.model.hessian_lagrangian_values(), b.hess[0][0].keep))
+                continue
             for (st, kind), (_, H) in zip(b.hess, self._hessians(b, lam_eq, lam_out)):
                 H = _coo(H, (len(b.inputs), len(b.inputs)))
                 parts.append(_take(st.data(H), st.keep))
