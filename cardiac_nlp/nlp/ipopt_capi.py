@@ -148,17 +148,24 @@ class IpoptCProblem:
         self.options: list[tuple[str, Any]] = []
         self._error: BaseException | None = None
         self._handle = None  # IPOPT's problem while solve() runs
-        jr, jc = (np.asarray(v, dtype=np.int32).ravel() for v in problem_obj.jacobianstructure()) \
-            if self.m else (np.zeros(0, np.int32),) * 2
-        if jr.shape != jc.shape:
-            raise SolverError("jacobianstructure returned rows and columns of different lengths")
-        self._jac = (jr, jc)
-        self._hess = None
-        if hasattr(problem_obj, "hessian") and hasattr(problem_obj, "hessianstructure"):
-            hr, hc = (np.asarray(v, dtype=np.int32).ravel() for v in problem_obj.hessianstructure())
-            if hr.shape != hc.shape or not np.all(hr >= hc):
+        # structures are checked here and fetched again when IPOPT asks for them: not held during the solve
+        self._has_hessian = hasattr(problem_obj, "hessian") and hasattr(problem_obj, "hessianstructure")
+        self._nnz_jac = self._structure("jacobian")[0].size
+        self._nnz_hess = self._structure("hessian")[0].size if self._has_hessian else 0
+
+    def _structure(self, what: str) -> tuple[np.ndarray, np.ndarray]:
+        """The problem's (rows, cols) of ``what`` ("jacobian" or "hessian") as int32, checked."""
+        if what == "jacobian":
+            if not self.m:
+                return (np.zeros(0, np.int32),) * 2
+            r, c = (np.asarray(v, dtype=np.int32).ravel() for v in self.obj.jacobianstructure())
+            if r.shape != c.shape:
+                raise SolverError("jacobianstructure returned rows and columns of different lengths")
+        else:
+            r, c = (np.asarray(v, dtype=np.int32).ravel() for v in self.obj.hessianstructure())
+            if r.shape != c.shape or not np.all(r >= c):
                 raise SolverError("hessianstructure must give matching rows and columns of the lower triangle")
-            self._hess = (hr, hc)
+        return r, c
 
     def add_option(self, key: str, value) -> None:
         self.options.append((key, value))
@@ -214,13 +221,16 @@ class IpoptCProblem:
             return True
         return self._guard(run)
 
-    def _sparse(self, nele, rows, cols, values, structure, evaluate, what: str) -> bool:
+    def _sparse(self, nele, rows, cols, values, evaluate, what: str) -> bool:
         """Fill IPOPT's structure (``values`` NULL) or values buffer of a sparse callback."""
         if nele == 0:
             return True
         if not values:
-            np.ctypeslib.as_array(rows, shape=(nele,))[:] = structure[0]
-            np.ctypeslib.as_array(cols, shape=(nele,))[:] = structure[1]
+            r, c = self._structure(what)
+            if r.size != nele:
+                raise SolverError(f"the {what} structure changed size ({r.size} entries for {nele})")
+            np.ctypeslib.as_array(rows, shape=(nele,))[:] = r
+            np.ctypeslib.as_array(cols, shape=(nele,))[:] = c
             return True
         vals = np.asarray(evaluate(), float).ravel()
         if vals.size != nele:
@@ -229,7 +239,7 @@ class IpoptCProblem:
         return True
 
     def _eval_jac_g(self, n, x, new_x, m, nele, rows, cols, values, _):
-        return self._guard(lambda: self._sparse(nele, rows, cols, values, self._jac,
+        return self._guard(lambda: self._sparse(nele, rows, cols, values,
                                                 lambda: self.obj.jacobian(self._x(n, x)), "jacobian"))
 
     def _eval_h(self, n, x, new_x, obj_factor, m, lam, new_lam, nele, rows, cols, values, _):
@@ -237,9 +247,9 @@ class IpoptCProblem:
             mult = np.ctypeslib.as_array(lam, shape=(m,)).copy() if m else np.zeros(0)
             return self.obj.hessian(self._x(n, x), mult, float(obj_factor))
 
-        if self._hess is None:
+        if not self._has_hessian:
             return False
-        return self._guard(lambda: self._sparse(nele, rows, cols, values, self._hess, evaluate, "hessian"))
+        return self._guard(lambda: self._sparse(nele, rows, cols, values, evaluate, "hessian"))
 
     def _intermediate(self, alg_mod, iter_count, obj_value, inf_pr, inf_du, mu, d_norm, reg, alpha_du,
                       alpha_pr, ls_trials, _):
@@ -258,9 +268,8 @@ class IpoptCProblem:
         callbacks = (_EVAL_F(self._eval_f), _EVAL_G(self._eval_g), _EVAL_GRAD_F(self._eval_grad_f),
                      _EVAL_JAC_G(self._eval_jac_g), _EVAL_H(self._eval_h))
         intermediate = _INTERMEDIATE(self._intermediate)  # kept alive until IpoptSolve returns
-        n_hess = self._hess[0].size if self._hess is not None else 0
         handle = lib.CreateIpoptProblem(self.n, _ptr(self.lb), _ptr(self.ub), self.m, _ptr(self.cl),
-                                        _ptr(self.cu), self._jac[0].size, n_hess, 0, *callbacks)
+                                        _ptr(self.cu), self._nnz_jac, self._nnz_hess, 0, *callbacks)
         if not handle:
             raise SolverError("IPOPT rejected the problem (inconsistent sizes or bounds)")
         try:
