@@ -13,9 +13,10 @@ from cardiac_nlp.nlp.block_kkt import _OK, _SINGULAR, BlockEliminationKKT, _Syst
 
 def _kkt(seed=0, states=3, dofs=7, controls=2, symmetric_core=True, delta_c=0.0, shared_pattern=False):
     """(dense augmented matrix, upper CSR 1-based ia, ja, values, n_variables, control indices); with
-    ``shared_pattern`` every state's tangent has the same sparsity (one mesh), other values."""
+    ``shared_pattern`` every state's tangent and Hessian have the same sparsity (one mesh), other values."""
     rng = np.random.default_rng(seed)
     tangent_pattern = sp.random(dofs, dofs, density=0.4, random_state=seed).toarray() != 0
+    hessian_pattern = sp.random(dofs + 1, dofs + 1, density=0.3, random_state=seed + 1).toarray() != 0
     size = dofs + 1  # dofs plus one output variable per state
     n_x = states * size + controls
     n_c = states * size
@@ -42,6 +43,8 @@ def _kkt(seed=0, states=3, dofs=7, controls=2, symmetric_core=True, delta_c=0.0,
         Jm = rng.standard_normal((size, controls))
         Jm[dofs] = 0.0
         H = sp.random(size, size, density=0.3, random_state=rng.integers(1 << 30)).toarray()
+        if shared_pattern:
+            H = hessian_pattern * rng.random((size, size))
         H = H + H.T + np.diag(rng.random(size))
         Hm = rng.standard_normal((size, controls))
         for rows, cols, block in ((c, v, J), (c, glob, Jm), (v, v, H), (v, glob, Hm)):
@@ -70,7 +73,7 @@ def test_block_solve_and_inertia_match_dense_linear_algebra(symmetric_core):
     owner, system = _system(A, ia, ja, n_x, glob)
     assert system.mode == "blocks" and owner.counts["blocks"] == 3 and owner.counts["coupling"] == len(glob)
     assert all(len(b.J.rr) == 1 for b in system.blocks)  # the output row is split off the core
-    status, negative = system.factorize(a)
+    status, negative = system.factorize(a, ia, ja)
     assert status == _OK and owner.counts["block_factorizations"] == 1
     assert negative == int((np.linalg.eigvalsh(A) < 0).sum())
     assert owner.counts["symmetric_cores"] == (3 if symmetric_core else 0)
@@ -84,7 +87,11 @@ def test_states_of_one_pattern_share_its_analysis_and_ordering():
     A, ia, ja, a, n_x, glob = _kkt(seed=11, states=4, shared_pattern=True)
     owner, system = _system(A, ia, ja, n_x, glob)
     assert len({id(b.J.pattern) for b in system.blocks}) == 1
-    status, negative = system.factorize(a)
+    # the states lie in the matrix alike: one copy of their relative positions and Hessian pattern
+    assert len({id(b.J.core_a) for b in system.blocks}) == 1 and len({b.J.base for b in system.blocks}) == 4
+    first = system.blocks[0]
+    assert all(b.H_pos is first.H_pos and np.shares_memory(b.H.indices, first.H.indices) for b in system.blocks)
+    status, negative = system.factorize(a, ia, ja)
     assert status == _OK and negative == int((np.linalg.eigvalsh(A) < 0).sum())
     assert list(system.blocks[0].J.pattern.orderings) == [-2]
     b = np.random.default_rng(3).standard_normal((A.shape[0], 2))
@@ -100,7 +107,7 @@ def test_inertia_counts_an_indefinite_reduced_hessian():
     A = A.copy()
     A[glob, glob] -= 1e3
     owner, system = _system(A, ia, ja, n_x, glob)
-    status, negative = system.factorize(a)
+    status, negative = system.factorize(a, ia, ja)
     assert status == _OK
     assert negative == int((np.linalg.eigvalsh(A) < 0).sum()) > A.shape[0] - n_x
 
@@ -108,7 +115,7 @@ def test_inertia_counts_an_indefinite_reduced_hessian():
 def test_regularised_constraints_fall_back_to_the_whole_matrix():
     A, ia, ja, a, n_x, glob = _kkt(seed=5, delta_c=1e-6)
     owner, system = _system(A, ia, ja, n_x, glob)
-    status, negative = system.factorize(a)
+    status, negative = system.factorize(a, ia, ja)
     assert status == _OK and owner.counts["general_factorizations"] == 1
     assert negative == int((np.linalg.eigvalsh(A) < 0).sum())
     b = np.random.default_rng(2).standard_normal((A.shape[0], 2))
@@ -123,7 +130,7 @@ def test_singular_state_jacobian_is_reported_to_ipopt_as_singular():
     # zero the first state's equilibrium row 0 against its dofs and controls: J_1 loses rank
     a[(rows < 8) & (cols == n_x)] = 0.0
     owner, system = _system(A, ia, ja, n_x, glob)
-    status, _ = system.factorize(a)
+    status, _ = system.factorize(a, ia, ja)
     assert status == _SINGULAR
 
 
@@ -131,7 +138,7 @@ def test_one_state_is_factorised_whole():
     A, ia, ja, a, n_x, glob = _kkt(seed=9, states=1)
     owner, system = _system(A, ia, ja, n_x, glob)
     assert system.mode == "general"
-    status, negative = system.factorize(a)
+    status, negative = system.factorize(a, ia, ja)
     assert status == _OK and negative == int((np.linalg.eigvalsh(A) < 0).sum())
     b = np.random.default_rng(4).standard_normal(A.shape[0])
     np.testing.assert_allclose(system.solve(b[:, None])[:, 0], np.linalg.solve(A, b), rtol=1e-8, atol=1e-10)

@@ -202,15 +202,15 @@ class _JacobianFactor:
     dense Schur complement Z = J_RR - J_RC J_CC^{-1} J_CR.
     """
 
-    def __init__(self, indptr, indices, pos, size, patterns: dict):
+    def __init__(self, indptr, indices, pos, size, patterns: dict, shared: dict):
         pattern = self.pattern = _JacobianPattern.shared(indptr, indices, size, patterns)
         self.rc, self.cc, self.rr, self.cr = pattern.rc, pattern.cc, pattern.rr, pattern.cr
-        # positions in IPOPT's values (int32: held for every state) of the core, and of its mirror entries
-        # where its pattern is symmetric; of the dense parts
-        self.core_a = pos[pattern.core_entries]
+        # positions in IPOPT's values of the core, and of its mirror entries where its pattern is symmetric
+        # (relative to ``base``: shared by the states of one layout); of the dense parts
+        self.base, self.core_a = _relative(pos[pattern.core_entries], shared)
         self.symmetric = pattern.symmetric
         if self.symmetric:
-            self.mirror_a = self.core_a[pattern.mirror]
+            self.mirror_a = _shared(self.core_a[pattern.mirror], shared)
         self.dense = {name: (flat, pos[entries], shape) for name, (flat, entries, shape) in pattern.dense.items()}
         self.solver: MKLPardiso | None = None
 
@@ -223,8 +223,9 @@ class _JacobianFactor:
         The core solve for the Schur complement Z of the rest shares one call with ``g``; its transposed
         counterpart shares the first :meth:`solve_transpose` call.
         """
-        core = a[self.core_a]
-        if self.symmetric and np.any(np.abs(core - a[self.mirror_a]) > 1e-12 * np.abs(core).max()):
+        at = a[self.base:]
+        core = at[self.core_a]
+        if self.symmetric and np.any(np.abs(core - at[self.mirror_a]) > 1e-12 * np.abs(core).max()):
             self.symmetric, self.solver = False, None  # not a symmetric core after all: LU from here on
         values = core[self.pattern.upper] if self.symmetric else core
         if self.solver is None:
@@ -297,12 +298,18 @@ class _JacobianFactor:
 class _StateBlock:
     """One state's rows of the KKT matrix: J_k (:class:`_JacobianFactor`), H_k, H_km, J_km."""
 
-    def __init__(self, var_nodes, con_nodes, J, H, Hm, Jm, n_global, patterns):
+    def __init__(self, var_nodes, con_nodes, J, H, Hm, Jm, n_global, patterns, shared):
         self.var_nodes, self.con_nodes = var_nodes, con_nodes
         nv = len(var_nodes)
-        self.J = _JacobianFactor(*J, nv, patterns)
-        self.H = sp.csr_matrix((np.zeros(len(H[2])), H[1], H[0]), shape=(nv, nv))
-        self.H_pos = H[2]
+        self.J = _JacobianFactor(*J, nv, patterns, shared)
+        # H_k by its upper triangle (IPOPT's), pattern arrays shared by the states of one layout
+        indptr, indices = _shared(H[0], shared), _shared(H[1], shared)
+        self.H = sp.csr_matrix((np.zeros(len(H[2])), indices, indptr), shape=(nv, nv))
+        rows = np.repeat(np.arange(nv), np.diff(indptr))
+        self.H_diagonal = _shared(np.flatnonzero(rows == indices), shared)  # data positions of the diagonal
+        self.H_diagonal_rows = _shared(indices[self.H_diagonal], shared)
+        del rows
+        self.H_base, self.H_pos = _relative(H[2], shared)
         self.Hm_flat, self.Hm_pos = Hm  # flat index into (nv, n_global), position in a
         self.Jm_flat, self.Jm_pos = Jm
         self.n_global = n_global
@@ -315,15 +322,24 @@ class _StateBlock:
         X = self.J.factorize(a, self.Jm)
         if X is None:
             return False
-        self.H.data[:] = a[self.H_pos]
+        self.H.data[:] = a[self.H_base:][self.H_pos]
         if self.n_global:
-            self.X, self.Y = X, self.J.solve_transpose(self.Hm - self.H @ X)
+            self.X, self.Y = X, self.J.solve_transpose(self.Hm - self._hessian_times(X))
         return True
+
+    def _hessian_times(self, x: np.ndarray) -> np.ndarray:
+        """H_k x from the upper triangle U: U x + U^T x - diag(U) x."""
+        H = self.H
+        out = H @ x + H.T @ x
+        d = np.zeros(H.shape[0])
+        d[self.H_diagonal_rows] = H.data[self.H_diagonal]
+        out -= d[:, None] * x if x.ndim == 2 else d * x
+        return out
 
     def substitute(self, f: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """B_k^{-1} (f, g) with d_c = 0: J x = g, J^T y = f - H x."""
         x = self.J.solve(g)
-        y = self.J.solve_transpose(f - self.H @ x)
+        y = self.J.solve_transpose(f - self._hessian_times(x))
         return x, y
 
     def schur_part(self) -> np.ndarray:
@@ -335,18 +351,24 @@ class _System:
 
     def __init__(self, owner: "BlockEliminationKKT", n: int, ia: np.ndarray, ja: np.ndarray):
         self.n = n
+        self.nnz = len(ja)
         self.signature = self.signature_of(n, ia, ja)
-        self.indptr = (ia - 1).astype(np.int32)  # IPOPT passes the upper triangle in 1-based CSR
-        self.indices = (ja - 1).astype(np.int32)
+        self._csr(ia, ja)
         self.general: MKLPardiso | None = None
         self.mode = "blocks"
         self.counts = owner.counts
         try:
             self._analyse(owner)
+            self.indptr = self.indices = None  # the blocks hold what they need; the general handle copies again
         except _Unstructured as why:
             self.mode = "general"
             self.why = str(why)
         owner.counts.update(self.structure)
+
+    def _csr(self, ia: np.ndarray, ja: np.ndarray) -> None:
+        """0-based int32 copies of IPOPT's CSR arrays (the upper triangle, 1-based)."""
+        self.indptr = (ia - 1).astype(np.int32)
+        self.indices = (ja - 1).astype(np.int32)
 
     @staticmethod
     def signature_of(n: int, ia: np.ndarray, ja: np.ndarray) -> tuple:
@@ -423,11 +445,9 @@ class _System:
         self.cc_pos = pos[cc]
         pos, r, c = pos[~cc], r[~cc], c[~cc]  # J entries: row c (constraint), column r (variable)
         Jr, Jc, Jp = by_block(block[c], loc[c], loc[r], pos)
-        pos, r, c = entries(inner & is_var[cols])  # H entries (both variables)
+        pos, r, c = entries(inner & is_var[cols])  # H entries (both variables): the upper triangle
         del inner
-        off = r != c
-        Hr, Hc, Hp = by_block(np.concatenate([block[r], block[r[off]]]), np.concatenate([loc[r], loc[c[off]]]),
-                              np.concatenate([loc[c], loc[r[off]]]), np.concatenate([pos, pos[off]]))
+        Hr, Hc, Hp = by_block(block[r], loc[r], loc[c], pos)
         pos, r, c = entries((kind == 1) | (kind == 2))
         other = np.where(is_global[r], c, r)
         gnode = np.where(is_global[r], r, c)
@@ -440,17 +460,21 @@ class _System:
         del kind
         self.blocks = []
         patterns: dict = {}  # Jacobian pattern -> its analysis, shared by the blocks
+        shared: dict = {}  # index arrays shared by the blocks of one layout
         for b in range(n_blocks):
             size = len(var_nodes[b])
             J = _csr_positions(Jr[b], Jc[b], Jp[b], size)
             H = _csr_positions(Hr[b], Hc[b], Hp[b], size)
+            if np.any(H[1] < np.repeat(np.arange(size), np.diff(H[0]))):
+                raise _Unstructured("a state's Hessian entries are not in the upper triangle")
             self.blocks.append(_StateBlock(var_nodes[b], con_nodes[b], J, H, (Mvr[b] * g + Mvg[b], Mvp[b]),
-                                           (Mcr[b] * g + Mcg[b], Mcp[b]), g, patterns))
+                                           (Mcr[b] * g + Mcg[b], Mcp[b]), g, patterns, shared))
+            Jr[b] = Jc[b] = Jp[b] = Hr[b] = Hc[b] = Hp[b] = None
         self.n_negative_blocks = int(sum(len(c) for c in con_nodes))
 
     # ------------------------------------------------------------------------------------- factorisation
-    def factorize(self, a: np.ndarray) -> tuple[int, int]:
-        """(error code, negative eigenvalues) of the matrix with values ``a``."""
+    def factorize(self, a: np.ndarray, ia: np.ndarray, ja: np.ndarray) -> tuple[int, int]:
+        """(error code, negative eigenvalues) of the matrix with values ``a`` (IPOPT's CSR ``ia``, ``ja``)."""
         if self.mode == "blocks" and not np.any(a[self.cc_pos]):
             self.counts["block_factorizations"] += 1
             g = len(self.global_nodes)
@@ -473,6 +497,8 @@ class _System:
             return _OK, self.n_negative_blocks + int((w < 0).sum())
         self.counts["general_factorizations"] += 1
         if self.general is None:
+            if self.indices is None:
+                self._csr(ia, ja)
             # symmetric indefinite: Bunch-Kaufman pivots with scaling and weighted matching (saddle points)
             self.general = MKLPardiso(self.indptr, self.indices, -2, a, settings={10: 1, 12: 1, 20: 1})
         self.general.factorize(a)
@@ -520,6 +546,20 @@ def _digest(*arrays: np.ndarray) -> str:
     for arr in arrays:
         digest.update(arr.tobytes())
     return digest.hexdigest()
+
+
+def _shared(arr: np.ndarray, shared: dict) -> np.ndarray:
+    """``arr`` (int32), or the equal array already in ``shared`` (digest -> array): the blocks of one layout
+    hold one copy of their index arrays."""
+    arr = np.ascontiguousarray(arr, dtype=np.int32)
+    return shared.setdefault((arr.size, _digest(arr)), arr)
+
+
+def _relative(pos: np.ndarray, shared: dict) -> tuple[int, np.ndarray]:
+    """(base, positions - base) of a block's positions in IPOPT's values, the relative part shared by blocks
+    with the same layout (the states of one pattern lie in the matrix alike, shifted)."""
+    base = int(pos.min()) if len(pos) else 0
+    return base, _shared(pos - base, shared)
 
 
 def _scatter_dense(a: np.ndarray, flat: np.ndarray, pos: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
@@ -598,14 +638,14 @@ class BlockEliminationKKT:
             if released is not None:
                 self.released = released
             return _OK
+        iav = np.ctypeslib.as_array(ia, shape=(n + 1,))
+        jav = np.ctypeslib.as_array(ja, shape=(int(iav[-1]) - 1,))
         if phase in (11, 12, 13):
             if key == 0:
                 key = len(self.systems) + 1
                 while key in self.systems:
                     key += 1
                 pt[0] = key
-            iav = np.ctypeslib.as_array(ia, shape=(n + 1,))
-            jav = np.ctypeslib.as_array(ja, shape=(int(iav[-1]) - 1,))
             released, self.released = self.released, None
             if released is not None and released.signature == _System.signature_of(n, iav, jav):
                 self.systems[key] = released
@@ -616,12 +656,11 @@ class BlockEliminationKKT:
                 self.systems[key] = _System(self, n, iav, jav)
                 _release_free_memory()
         system = self.systems[key]
-        nnz = len(system.indices)
         if phase in (11, 12, 13, 22, 23):
             if phase == 11:
                 return _OK
-            values = np.ctypeslib.as_array(a, shape=(nnz,))
-            status, negative = system.factorize(values)
+            values = np.ctypeslib.as_array(a, shape=(system.nnz,))
+            status, negative = system.factorize(values, iav, jav)
             iparm[13] = 0  # no perturbed pivots
             iparm[6] = 0
             if status != _OK:
