@@ -323,16 +323,16 @@ class _StateBlock:
         if X is None:
             return False
         self.H.data[:] = a[self.H_base:][self.H_pos]
+        self.H_diagonal_values = np.zeros(len(self.var_nodes))
+        self.H_diagonal_values[self.H_diagonal_rows] = self.H.data[self.H_diagonal]
         if self.n_global:
             self.X, self.Y = X, self.J.solve_transpose(self.Hm - self._hessian_times(X))
         return True
 
     def _hessian_times(self, x: np.ndarray) -> np.ndarray:
         """H_k x from the upper triangle U: U x + U^T x - diag(U) x."""
-        H = self.H
+        H, d = self.H, self.H_diagonal_values
         out = H @ x + H.T @ x
-        d = np.zeros(H.shape[0])
-        d[self.H_diagonal_rows] = H.data[self.H_diagonal]
         out -= d[:, None] * x if x.ndim == 2 else d * x
         return out
 

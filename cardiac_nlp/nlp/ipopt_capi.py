@@ -149,9 +149,13 @@ class IpoptCProblem:
         self._error: BaseException | None = None
         self._handle = None  # IPOPT's problem while solve() runs
         # structures are checked here and fetched again when IPOPT asks for them: not held during the solve
+        # (the ones fetched here wait for IPOPT's first request, which takes them)
         self._has_hessian = hasattr(problem_obj, "hessian") and hasattr(problem_obj, "hessianstructure")
-        self._nnz_jac = self._structure("jacobian")[0].size
-        self._nnz_hess = self._structure("hessian")[0].size if self._has_hessian else 0
+        self._pending = {"jacobian": self._structure("jacobian")}
+        if self._has_hessian:
+            self._pending["hessian"] = self._structure("hessian")
+        self._nnz_jac = self._pending["jacobian"][0].size
+        self._nnz_hess = self._pending["hessian"][0].size if self._has_hessian else 0
 
     def _structure(self, what: str) -> tuple[np.ndarray, np.ndarray]:
         """The problem's (rows, cols) of ``what`` ("jacobian" or "hessian") as int32, checked."""
@@ -226,7 +230,7 @@ class IpoptCProblem:
         if nele == 0:
             return True
         if not values:
-            r, c = self._structure(what)
+            r, c = self._pending.pop(what, None) or self._structure(what)
             if r.size != nele:
                 raise SolverError(f"the {what} structure changed size ({r.size} entries for {nele})")
             np.ctypeslib.as_array(rows, shape=(nele,))[:] = r

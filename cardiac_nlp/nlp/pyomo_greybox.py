@@ -77,6 +77,10 @@ class _FixedStructure:
     def of(cls, matrix: sp.coo_matrix) -> "_FixedStructure":
         return cls(np.asarray(matrix.row).copy(), np.asarray(matrix.col).copy(), matrix.shape[1])
 
+    @property
+    def declared(self) -> bool:
+        return self._provider is not None
+
     def coordinates(self) -> tuple[np.ndarray, np.ndarray]:
         if self._provider is None:
             return self._row, self._col
@@ -167,16 +171,19 @@ class GreyBoxRows:
             self._set_inputs(b, x0)
             n_in = len(b.inputs)
             keep_col = b.input_cols >= 0
-            declared = hasattr(b.model, "jacobian_structure")
+            declared = b.model.jacobian_structure() if hasattr(b.model, "jacobian_structure") else None
             if b.n_eq:
                 b.jac_eq = (_declared(lambda m=b.model: m.jacobian_structure()[0], (b.n_eq, n_in)) if declared
                             else _FixedStructure.of(_coo(b.model.evaluate_jacobian_equality_constraints(),
                                                          (b.n_eq, n_in))))
-                b.jac_eq.keep = _kept(keep_col[b.jac_eq.coordinates()[1]])
+                col = np.asarray(declared[0][1]) if declared else b.jac_eq.coordinates()[1]
+                b.jac_eq.keep = _kept(keep_col[col])
             if b.n_out:
                 b.jac_out = (_declared(lambda m=b.model: m.jacobian_structure()[1], (b.n_out, n_in)) if declared
                              else _FixedStructure.of(_coo(b.model.evaluate_jacobian_outputs(), (b.n_out, n_in))))
-                b.jac_out.keep = _kept(keep_col[b.jac_out.coordinates()[1]])
+                col = np.asarray(declared[1][1]) if declared else b.jac_out.coordinates()[1]
+                b.jac_out.keep = _kept(keep_col[col])
+            del declared
             b.hess = []
             if hasattr(b.model, "hessian_structure") and hasattr(b.model, "evaluate_hessian_lagrangian"):
                 hessians = [("lagrangian", _declared(b.model.hessian_structure, (n_in, n_in)))]
@@ -194,16 +201,20 @@ class GreyBoxRows:
         once, and the blocks' own structures are not copied in between)."""
         jr, jc = [], []
         for b in self.blocks:
+            # a declared structure is fetched once for both parts
+            declared = b.model.jacobian_structure() if b.jac_eq is not None and b.jac_eq.declared or \
+                b.jac_out is not None and b.jac_out.declared else None
             if b.n_eq:
-                row, col = b.jac_eq.coordinates()
+                row, col = (np.asarray(a) for a in declared[0]) if declared else b.jac_eq.coordinates()
                 jr.append(b.row0 + _take(row, b.jac_eq.keep))
                 jc.append(b.input_cols[_take(col, b.jac_eq.keep)])
             if b.n_out:
-                row, col = b.jac_out.coordinates()
+                row, col = (np.asarray(a) for a in declared[1]) if declared else b.jac_out.coordinates()
                 jr.append(b.row0 + b.n_eq + _take(row, b.jac_out.keep))
                 jc.append(b.input_cols[_take(col, b.jac_out.keep)])
                 jr.append(compact_index(b.row0 + b.n_eq + np.arange(b.n_out), b.row0 + b.n_eq + b.n_out))
                 jc.append(b.output_cols)
+            del declared
         empty = np.zeros(0, dtype=np.int64)
         return (np.concatenate(jr), np.concatenate(jc)) if jr else (empty, empty)
 
