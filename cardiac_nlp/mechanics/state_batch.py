@@ -14,8 +14,11 @@ at every iterate, for all states at once,
 law (``kernels.stress`` / ``tangent`` / ``field_derivatives`` and the second-derivative kernel
 ``lagrangian_hessian``), the element forms of :mod:`.forms` (``tangent_blocks`` assembles the Hessian's
 displacement-pressure block from d2phi/dF2 and d2phi/dF dp exactly as it assembles the tangent from A and
-cof(F)) and the fixed-pattern :class:`~cardiac_nlp.fem.assembly.SparseAssembler`.  One kernel call covers the
-quadrature points of all K states; patterns are built for one state and replicated.
+cof(F)) and the fixed-pattern :class:`~cardiac_nlp.fem.assembly.SparseAssembler`.  Residuals take one kernel
+call for the quadrature points of all K states; Jacobians and Hessians go through the states in groups of about
+``CHUNK_POINTS`` points, so their per-point tangents and element matrices exist for one group at a time.
+Patterns are built for one state; the batch's coordinates are built from them on request
+(:meth:`StateBatch.jacobian_structure`, :meth:`StateBatch.hessian_structure`).
 
 Control fields are law fields (material parameters, gamma, ...) given per state as a vector ``M[k]``: the
 concatenation of the fields in ``controls`` order, each a constant (1 value) or a P1 field (one value per

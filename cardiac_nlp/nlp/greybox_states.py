@@ -16,7 +16,7 @@ fixed at the prescribed values) and their nonlinear observations, then :meth:`St
   volumes of :meth:`StateBlock.cavity_volume`,
 
 with values, Jacobians and the Lagrangian Hessian from :class:`~cardiac_nlp.mechanics.state_batch.StateBatch`
--- the forward solver's compiled point kernels plus their second derivatives, all states in one call.
+-- the forward solver's compiled point kernels plus their second derivatives, for all states together.
 Linear observations (:meth:`StateBlock.linear_observation`, e.g. segment strains) are plain linear Pyomo
 constraints on the state variables.
 
