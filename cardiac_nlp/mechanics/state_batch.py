@@ -441,6 +441,7 @@ class StateBatch:
         kern = self.problem.kernels
         per = self._jac_asm.nnz
         eq = np.empty(self.n_eq_entries)
+        nc = self.nc
         u = c["W"][:, :self.n_u].reshape(self.K, -1, 3)
         X = self.problem.space.p2.node_coords
         functional_entries: list = [None] * len(self._functionals)
@@ -461,7 +462,6 @@ class StateBatch:
                 facet_K.append(Kf * f.values[group.start:group.stop, None, None, None])
             for f in self._springs:
                 facet_K.append(f.mass[None] * f.values[group.start:group.stop, None, None, None])
-            nc = self.nc
             for i, k in enumerate(group):
                 s = slice(i * nc, (i + 1) * nc)
                 eq[k * per:(k + 1) * per] = self._assemble(self._jac_asm, [Ke[s]] + [fk[i] for fk in facet_K]
@@ -510,7 +510,7 @@ class StateBatch:
         G = self._gradients(lam_u)
         mu = self._p1_points(Lam[:, self.n_u:])
         ctrl = self._control_columns
-        per = int(np.count_nonzero(self._hess_lower))
+        per = self._hess_local[0].size  # one state's lower-triangle entries
         out = np.empty(K * per)
         for group in self._state_groups():
             points, cells = self._group_points(c, group)

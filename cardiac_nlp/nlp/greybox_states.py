@@ -248,7 +248,6 @@ class EquilibriumGreyBox(ExternalGreyBoxModel):
         free = pb.free
         self.colmap = compact_index(np.concatenate([(np.arange(K)[:, None] * n_dofs + free[None, :]).ravel(),
                                                     m_index.ravel()]), self.n_in)
-        self._n_eq_entries = batch.n_eq_entries
         # outputs: reactions are the batch's functionals (in order), volumes are evaluated here
         self.outputs = builder.outputs
         reaction_rank = {}

@@ -22,8 +22,8 @@ same (row, col) arrays are used as they are, others are mapped entry by entry in
 outside it is an error).  Declared structures are not held here but asked for again when the solver needs
 them (once per solve).  A model that declares its structures may also offer their values alone, in the
 declared order, without building matrices: ``jacobian_equality_values()``, ``jacobian_output_values()`` and
-``hessian_lagrangian_values()`` (after the multipliers are set); the bridge then uses those.  Fixed input variables are constants: their values are passed to the model and
-their columns dropped.
+``hessian_lagrangian_values()`` (after the multipliers are set); the bridge then uses those.  Fixed input
+variables are constants: their values are passed to the model and their columns dropped.
 """
 from __future__ import annotations
 
@@ -79,6 +79,7 @@ class _FixedStructure:
 
     @property
     def declared(self) -> bool:
+        """Whether this is a model's declared structure (its values may come in that order alone)."""
         return self._provider is not None
 
     def coordinates(self) -> tuple[np.ndarray, np.ndarray]:
@@ -130,6 +131,7 @@ class _Block:
     fixed_values: np.ndarray | None = None  # current values of the fixed inputs
     jac_eq: _FixedStructure | None = None
     jac_out: _FixedStructure | None = None
+    declared_jacobian: bool = False  # the model declares its Jacobian structure (fetched from it on request)
     hess: list | None = None  # [(_FixedStructure, kind)] kind: "lagrangian" | "eq" | "out"
 
 
@@ -171,7 +173,8 @@ class GreyBoxRows:
             self._set_inputs(b, x0)
             n_in = len(b.inputs)
             keep_col = b.input_cols >= 0
-            declared = b.model.jacobian_structure() if hasattr(b.model, "jacobian_structure") else None
+            b.declared_jacobian = hasattr(b.model, "jacobian_structure")
+            declared = b.model.jacobian_structure() if b.declared_jacobian else None
             if b.n_eq:
                 b.jac_eq = (_declared(lambda m=b.model: m.jacobian_structure()[0], (b.n_eq, n_in)) if declared
                             else _FixedStructure.of(_coo(b.model.evaluate_jacobian_equality_constraints(),
@@ -201,9 +204,7 @@ class GreyBoxRows:
         once, and the blocks' own structures are not copied in between)."""
         jr, jc = [], []
         for b in self.blocks:
-            # a declared structure is fetched once for both parts
-            declared = b.model.jacobian_structure() if b.jac_eq is not None and b.jac_eq.declared or \
-                b.jac_out is not None and b.jac_out.declared else None
+            declared = b.model.jacobian_structure() if b.declared_jacobian else None  # once for both parts
             if b.n_eq:
                 row, col = (np.asarray(a) for a in declared[0]) if declared else b.jac_eq.coordinates()
                 jr.append(b.row0 + _take(row, b.jac_eq.keep))
@@ -280,14 +281,14 @@ class GreyBoxRows:
         for b in self.blocks:
             self._set_inputs(b, x)
             if b.n_eq:
-                if hasattr(b.model, "jacobian_equality_values"):
+                if b.declared_jacobian and hasattr(b.model, "jacobian_equality_values"):
                     values = b.model.jacobian_equality_values()
                 else:
                     values = b.jac_eq.data(_coo(b.model.evaluate_jacobian_equality_constraints(),
                                                 (b.n_eq, len(b.inputs))))
                 parts.append(_take(values, b.jac_eq.keep))
             if b.n_out:
-                if hasattr(b.model, "jacobian_output_values"):
+                if b.declared_jacobian and hasattr(b.model, "jacobian_output_values"):
                     values = b.model.jacobian_output_values()
                 else:
                     values = b.jac_out.data(_coo(b.model.evaluate_jacobian_outputs(), (b.n_out, len(b.inputs))))
@@ -303,9 +304,10 @@ class GreyBoxRows:
             r = b.row0 - self.row0
             lam_eq = np.asarray(lam[r:r + b.n_eq], float)
             lam_out = np.asarray(lam[r + b.n_eq:r + b.n_eq + b.n_out], float)
-            if len(b.hess) == 1 and b.hess[0][1] == "lagrangian" and hasattr(b.model, "hessian_lagrangian_values"):
+            st = b.hess[0][0] if len(b.hess) == 1 else None
+            if st is not None and st.declared and hasattr(b.model, "hessian_lagrangian_values"):
                 self._set_multipliers(b, lam_eq, lam_out)
-                parts.append(_take(b.model.hessian_lagrangian_values(), b.hess[0][0].keep))
+                parts.append(_take(b.model.hessian_lagrangian_values(), st.keep))
                 continue
             for (st, kind), (_, H) in zip(b.hess, self._hessians(b, lam_eq, lam_out)):
                 H = _coo(H, (len(b.inputs), len(b.inputs)))
