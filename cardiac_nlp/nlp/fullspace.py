@@ -186,8 +186,7 @@ def solve_full_space(nlp: FullSpaceNLP, *, hessian: str = "exact", options: Mapp
     KKT systems by eliminating every state through its own Jacobian, the controls by their dense Schur
     complement (:mod:`cardiac_nlp.nlp.block_kkt`; the whole matrix by MKL PARDISO where that structure is
     absent, e.g. a single state; MUMPS for models without states); ``whole`` lets IPOPT factorise the whole
-    matrix with MUMPS.  An
-    ``options`` entry ``linear_solver`` overrides both.
+    matrix with MUMPS.  An ``options`` entry ``linear_solver`` overrides both.
     """
     from .pyomo_ipopt import solve_pyomo
 

@@ -142,8 +142,8 @@ def build_full_space(problem: ShearFitProblem, m0, *, initialize: str = "forward
     u = c/L X_i e_j (which meets both plates' conditions) with zero pressure, without any forward solve;
     ``"zero"`` at the undeformed state with the prescribed plate displacement; ``initial_rtol``: Newton's
     relative tolerance of the forward start, whose continuation then takes shear steps up to
-    :data:`INITIAL_MAX_SHEAR_INCREMENT` (None: the model's own settings, a converged forward solution).  ``formulation``: ``greybox``
-    (states and parameters only, kernel-served equilibrium; ``parameter_copies`` per state, the default:
+    :data:`INITIAL_MAX_SHEAR_INCREMENT` (None: the model's own settings, a converged forward solution).
+    ``formulation``: ``greybox`` (states and parameters only, kernel-served equilibrium; ``parameter_copies`` per state, the default:
     the shared parameter columns couple all states in the KKT factorisation, and on the Dokos N = 3 fit,
     G = 10, the fit took about 7x more CPU time without copies) or ``lifted``
     (the pure-Pyomo cross-check; ``share_threshold``, ``max_tree``).  Built with Python's cyclic garbage
