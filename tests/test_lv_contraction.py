@@ -221,7 +221,7 @@ def test_bridge_noise_model_weighs_each_point_by_its_variance(tiny_data, monkeyp
     residual[5] = np.nan  # a strain missing at point k - 1 leaves that entry of point k as measured
     settings = ca.AssimilationSettings(strain_noise="bridge-sequential")
     with pytest.raises(Built):
-        ca.fit_point(model, meas, 4, settings, None, None, {}, {}, residual)
+        ca.fit_point(model, meas, 4, settings, None, None, {}, {}, {3: residual})
     expected = meas.strain_vector(4, model.segment_ids) - rho[4] * np.nan_to_num(residual)
     np.testing.assert_allclose(seen["strains"], expected, rtol=0, atol=1e-15)
     assert seen["strains"][5] == meas.strain_vector(4, model.segment_ids)[5]
@@ -276,7 +276,7 @@ def test_fit_contraction_recovers_clean_synthetic_data_and_resumes(tiny_data, tm
         if k == 5 and not calls.count("resumed"):
             raise KeyboardInterrupt
         calls.append(k)
-        residuals[k] = a[5]  # measured minus model strains of point k - 1 (after a resume: from its checkpoint)
+        residuals[k] = a[5][k - 1]  # measured minus model strains of point k - 1 (after a resume: its checkpoint)
         return real(model, meas, k, *a, **kw)
 
     monkeypatch.setattr(ca, "fit_point", interrupted)
@@ -296,6 +296,40 @@ def test_fit_contraction_recovers_clean_synthetic_data_and_resumes(tiny_data, tm
     for name in ("fields.xdmf", "fields.h5", "fields.npz", "points.csv", "strain_curves.png", "pv_loop.png",
                  "misfits.png", "gamma_bullseye.png", "result.json", "run.log"):
         assert (tmp_path / "fit" / name).is_file(), name
+
+
+def test_smoothed_fit_refits_each_point_from_both_sides_and_resumes_inside_a_sweep(tiny_data, tmp_path, capsys,
+                                                                                   monkeypatch):
+    """bridge-smoothed: the sequential pass conditions point k on the points before it, the sweep on all others;
+    an interrupt in the sweep resumes at its first unfinished point; clean data stay recovered."""
+    from cardiac_nlp.experiments.lv import contraction_assimilation as ca
+
+    args = ["lv", "fit-contraction", "--mesh", str(tiny_data / "mesh.vtu"), "--strains",
+            str(tiny_data / "strains.csv"), "--volumes", str(tiny_data / "volumes.csv"), "--truth",
+            str(tiny_data / "truth"), "--lam", "1e-4", "--fix-material", "--strain-covariance", "table-3.1",
+            "--strain-noise", "bridge-smoothed", "--out", str(tmp_path / "fit"), "--json", "--quiet"]
+    real = ca.fit_point
+    calls = []
+
+    def interrupted(model, meas, k, *a, **kw):
+        known = sorted(a[5])
+        if len(known) == 7 and k == 5 and "resumed" not in calls:
+            raise KeyboardInterrupt
+        calls.append((k, tuple(known)))
+        return real(model, meas, k, *a, **kw)
+
+    monkeypatch.setattr(ca, "fit_point", interrupted)
+    code, _, _ = _run(args, capsys)
+    assert code == 130
+    assert calls == [(k, tuple(range(k))) for k in range(3, 8)] + [(3, (0, 1, 2, 4, 5, 6, 7)),
+                                                                  (4, (0, 1, 2, 3, 5, 6, 7))]
+    calls.append("resumed")
+    code, out, err = _run(args + ["--resume"], capsys)
+    assert code == 0, err
+    assert calls[-3:] == [(k, tuple(j for j in range(8) if j != k)) for k in (5, 6, 7)]
+    r = json.loads(out)
+    assert [len(p["ipopt_iterations_per_sweep"]) for p in r["points"]] == [2] * 5
+    assert r["gamma_err"] < 0.02 and r["u_err_mm"] < 0.7
 
 
 @pytest.mark.parametrize("extra, needle", [

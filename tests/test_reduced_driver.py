@@ -153,6 +153,31 @@ def test_gauss_newton_uses_the_sparse_pattern_and_converges_in_few_iterations():
         assert res.objective == pytest.approx(rf(exact), rel=1e-8)
 
 
+def test_warm_start_with_multipliers_keeps_a_start_at_the_optimum_of_a_nearby_problem():
+    """A refit of slightly changed data from the old optimum: with the old bound multipliers IPOPT stays near
+    it (few iterations, the objective never above its start); without them a fresh barrier first moves the
+    start into the interior.  Both reach the new minimiser."""
+    n = 2_000
+    rf = SmoothedField(n)
+    opts = {"bound_push": 1e-6, "bound_frac": 1e-6, "tol": 1e-10, "acceptable_tol": 1e-10}
+    first = minimize_ipopt(rf, np.full(n, 0.45), hessian="gauss-newton", scaling="none", options=opts)
+    m_old = np.asarray(first.params["gamma"])
+    rf.c = rf.c + 1e-3 * np.random.default_rng(1).standard_normal(n)  # the data of the refit
+    rf.reset_counters()
+    exact = exact_minimiser(rf)
+    cold = minimize_ipopt(rf, m_old, hessian="gauss-newton", scaling="none", options=opts)
+    warm = minimize_ipopt(rf, m_old, hessian="gauss-newton", scaling="none", options=opts,
+                          multipliers=first.multipliers)
+    for res in (cold, warm):  # the data moved by 1e-3; both minimisers to 1e-5 (measured 2.9e-6 and 5.0e-6)
+        m = np.asarray(res.params["gamma"])
+        assert res.success and np.abs(m - exact).max() < 1e-5 and kkt_violation(rf, m) < 1e-5
+    assert warm.settings["ipopt_options"]["warm_start_init_point"] == "yes"
+    assert warm.iterations <= cold.iterations // 3  # measured 1 against 15
+    start = rf(np.clip(m_old, 1e-6, 0.9 - 1e-6))
+    assert max(h["objective"] for h in warm.history) <= start * (1 + 1e-9)  # cold: 24 % above its start
+    assert max(h["objective"] for h in cold.history) > 1.1 * start
+
+
 def test_exact_hessian_from_hessian_vector_products_and_slsqp_agree():
     rf = SmoothedField(30, seed=3)
     exact = minimize(rf, np.full(30, 0.45), hessian="exact", scaling="none", options={"tol": 1e-10})

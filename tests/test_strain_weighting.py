@@ -98,6 +98,47 @@ def test_sequential_prediction_is_the_regression_of_the_generated_noise_on_the_p
         assert not rho.any() and np.array_equal(var, sw.strain_noise_variances(np.arange(1.0, n + 1), model))
 
 
+def test_conditioning_on_both_sides_is_the_regression_of_the_generated_noise_on_the_neighbours():
+    """strain_noise_conditional: on the points before k it is rho_k and the sequential variance; on all other
+    points it is the regression of e_k on e_(k-1), e_(k+1) of 3,995 generated histories (even spacing: the
+    mean of the neighbours, variance factor 1/2, the tridiagonal precision of the bridge)."""
+    from cardiac_nlp.experiments.lv.contraction_synthetic import strain_noise
+
+    S = sw.TABLE_3_1_COVARIANCE
+    rng = np.random.default_rng(7)
+    for times in (np.arange(1.0, 9.0), np.array([1.0, 1.5, 4.0, 6.0, 6.5])):
+        n = times.size
+        C = sw.strain_noise_covariance(times, "bridge-smoothed")
+        assert np.allclose(np.diag(C), sw.strain_noise_variances(times, "bridge"), rtol=1e-12)
+        P = np.linalg.inv(C)
+        even = np.allclose(np.diff(times), 1.0)
+        if even:  # a Markov chain: tridiagonal precision, and the past enters through the previous point alone
+            assert np.allclose(P[np.abs(np.subtract.outer(range(n), range(n))) > 1], 0.0, atol=1e-9)
+        rho, var = sw.strain_noise_prediction(times, "bridge-sequential")
+        W = np.concatenate([strain_noise(rng, times) for _ in range(235)], axis=1)
+        W = W - W.mean(axis=1, keepdims=True)
+        for k in range(1, n):
+            w, v = sw.strain_noise_conditional(times, "bridge-sequential", k, range(k))
+            if even:
+                assert np.allclose(w, np.eye(k)[-1] * rho[k], atol=1e-12) and v == pytest.approx(var[k], rel=1e-12)
+            assert v <= var[k] + 1e-12  # the whole past predicts at least as well as the previous point
+            others = [j for j in range(n) if j != k]
+            w, v = sw.strain_noise_conditional(times, "bridge-smoothed", k, others)
+            assert v == pytest.approx(1.0 / P[k, k], rel=1e-10) and v <= var[k] + 1e-12
+            X = np.stack([W[j].reshape(-1) for j in others], axis=1)
+            coef = np.linalg.lstsq(X, W[k].reshape(-1), rcond=None)[0]
+            assert np.allclose(coef, w, atol=0.04), (k, coef, w)
+            left = W[k] - np.tensordot(w, W[others], axes=1)
+            assert np.trace(np.cov(left.T)) == pytest.approx(v * np.trace(S), rel=0.1), k
+    w, v = sw.strain_noise_conditional(np.arange(1.0, 9.0), "bridge-smoothed", 4, [0, 1, 2, 3, 5, 6, 7])
+    assert np.allclose(w, [0, 0, 0, 0.5, 0.5, 0, 0], atol=1e-12) and v == pytest.approx(0.5, rel=1e-12)
+    for model in ("independent", "bridge"):  # no conditioning: the marginal variance
+        w, v = sw.strain_noise_conditional(np.arange(1.0, 9.0), model, 4, [3, 5])
+        assert not w.any() and v == sw.strain_noise_variances(np.arange(1.0, 9.0), model)[4]
+    with pytest.raises(ValueError):
+        sw.strain_noise_conditional(np.arange(1.0, 9.0), "bridge-smoothed", 4, [4])
+
+
 def test_point_variance_scales_the_whitening_and_bad_times_are_refused():
     S = sw.TABLE_3_1_COVARIANCE
     measured = np.ones(6, bool)

@@ -329,7 +329,7 @@ def _contraction_settings(args):
                                 passive_alpha=args.passive_alpha,
                                 material0=_material(args.material), max_gamma_increment=args.gamma_increment,
                                 ipopt=_ipopt_options(args.ipopt_option), strain_covariance=args.strain_covariance,
-                                strain_noise=args.strain_noise)
+                                strain_noise=args.strain_noise, smoothing_sweeps=args.smoothing_sweeps)
 
 
 def _sweep_points(text: str, contraction_points: list[int]) -> list[int] | None:
@@ -420,13 +420,14 @@ def fit_contraction_handler(args, ctx) -> dict:
         truth = read_truth(truth_dir) if truth_dir else None
         if truth is not None:
             ca.check_truth(model, truth, meas.n_times)
-        n_c = meas.n_times - settings.n_passive
+        n_c = (meas.n_times - settings.n_passive) * (1 + settings.sweeps)  # point fits, smoothing sweeps included
         bar = ctx.progress(total=n_c + 1, desc="points")
 
         def on_point(pf):
             bar.update(1)
-            log.info("point %d (p = %.3g kPa): I_vol %.3e, I_strain %.3e, |grad gamma|^2 %.3e, %d IPOPT iterations, "
-                     "%.1f s", pf.index + 1, pf.pressure, pf.parts["volume"], pf.parts["strain"],
+            log.info("point %d%s (p = %.3g kPa): I_vol %.3e, I_strain %.3e, |grad gamma|^2 %.3e, %d IPOPT iterations, "
+                     "%.1f s", pf.index + 1, f", sweep {pf.fit['sweep']}" if pf.fit.get("sweep") else "",
+                     pf.pressure, pf.parts["volume"], pf.parts["strain"],
                      pf.parts["regularisation"], pf.iterations, pf.fit.get("wall_s", 0.0))
             if pf.fit.get("success") is False:
                 log.warning("point %d: IPOPT stopped without convergence (%s); its gamma is the last iterate",
@@ -593,8 +594,13 @@ def _register_fit_contraction(sub) -> None:
     m.add_argument("--strain-noise", default="independent",
                    help="strain noise over the points: independent (default: each point weighed alike), bridge "
                         "(drift-corrected random walk: a point's strains weighed by 1 / its noise variance "
-                        "factor, largest mid-cycle; times counted from the reference frame) or bridge-sequential "
-                        "(the same, with the noise predicted from the previous point's residual subtracted)")
+                        "factor, largest mid-cycle; times counted from the reference frame), bridge-sequential "
+                        "(the same, with the noise predicted from the previous point's residual subtracted) or "
+                        "bridge-smoothed (bridge-sequential, then sweeps refitting each point with the noise "
+                        "predicted from the points on both sides)")
+    m.add_argument("--smoothing-sweeps", type=int, default=1,
+                   help="sweeps over the contraction points after the sequential fit, with --strain-noise "
+                        "bridge-smoothed (default 1)")
     m.add_argument("--hessian", default="gauss-newton", help="gauss-newton (default) or limited-memory (L-BFGS)")
     m.add_argument("--ipopt-option", action="append", metavar="KEY=VALUE", help="extra IPOPT option (repeatable)")
     s = p.add_argument_group("alpha / lambda selection (L-criterion)")

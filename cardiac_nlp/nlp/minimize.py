@@ -323,7 +323,8 @@ def _finish(rf: ReducedFunctional, obj: _Objective, x: np.ndarray, started: floa
 def minimize_ipopt(rf: ReducedFunctional, m0, *, hessian: str = "limited-memory", scaling="log",
                    reference=None, gradient: str = "adjoint", fd_step: float = 1e-6,
                    options: Mapping[str, Any] | None = None,
-                   objective_change_tol: float | None = None) -> FitResult:
+                   objective_change_tol: float | None = None,
+                   multipliers: Mapping[str, Any] | None = None) -> FitResult:
     """Minimise ``rf`` with IPOPT from the physical start ``m0`` (see the module docstring).
 
     ``scaling``: ``log`` | ``ref`` (with ``reference`` magnitudes) | ``none`` or a
@@ -331,6 +332,10 @@ def minimize_ipopt(rf: ReducedFunctional, m0, *, hessian: str = "limited-memory"
     differences (comparisons only).  ``objective_change_tol``: a change of the objective (in its own units,
     not scaled by 1 / f(x0)) between iterations below which an iterate is acceptable (IPOPT's
     ``acceptable_obj_change_tol`` in the scaled objective; the fit ends after ``acceptable_iter`` of them).
+    ``multipliers``: bound multipliers ``{"lower": ..., "upper": ...}`` (``FitResult.multipliers`` of an earlier
+    fit of the same controls) for a warm start: IPOPT starts from them (``warm_start_init_point``) with its
+    pushes off the bounds as small as ``bound_push`` and ``bound_frac``, so that a start at or near an
+    optimum stays there instead of being moved into the interior by a fresh barrier.
     """
     if hessian not in HESSIANS:
         raise InputError(f"unknown hessian '{hessian}'", field="hessian", fix=f"use {', '.join(HESSIANS)}")
@@ -340,8 +345,12 @@ def minimize_ipopt(rf: ReducedFunctional, m0, *, hessian: str = "limited-memory"
     pattern = _hessian_pattern(rf, hessian)
     m0, sc, x0, lo, hi = _start(rf, m0, scaling, reference)
     obj = _Objective(rf, sc, gradient, fd_step)
+    if multipliers is not None:
+        d = sc.dm_dx(interior_start(x0, lo, hi, options))
+        multipliers = (rf.controls.join(multipliers["lower"]) * d, rf.controls.join(multipliers["upper"]) * d)
     try:
-        return _solve_ipopt(rf, obj, x0, lo, hi, hessian, pattern, options, started, stats0, objective_change_tol)
+        return _solve_ipopt(rf, obj, x0, lo, hi, hessian, pattern, options, started, stats0, objective_change_tol,
+                            multipliers)
     finally:
         obj.close()
 
@@ -365,8 +374,12 @@ def interior_start(x0, lo, hi, options: Mapping[str, Any] | None = None) -> np.n
     return x
 
 
+#: IPOPT's pushes of a warm start's multipliers off zero (``warm_start_mult_bound_push``)
+WARM_START_MULT_PUSH = 1e-9
+
+
 def _solve_ipopt(rf, obj, x0, lo, hi, hessian, pattern, options, started, stats0,
-                 objective_change_tol=None) -> FitResult:
+                 objective_change_tol=None, multipliers=None) -> FitResult:
     sc = obj.scaling
     x0 = interior_start(x0, lo, hi, options)
     f0 = obj.f(x0)  # the start must be solvable: a ConvergenceError here propagates
@@ -380,10 +393,16 @@ def _solve_ipopt(rf, obj, x0, lo, hi, hessian, pattern, options, started, stats0
         opts["acceptable_obj_change_tol"] = float(objective_change_tol) * opts["obj_scaling_factor"]
     if hessian == "limited-memory":
         opts["hessian_approximation"] = "limited-memory"
-    opts.update(options or {})
+    user = dict(options or {})
+    if multipliers is not None:
+        opts.update({"warm_start_init_point": "yes", "warm_start_mult_bound_push": WARM_START_MULT_PUSH,
+                     "warm_start_bound_push": float(user.get("bound_push", 0.01)),
+                     "warm_start_bound_frac": float(user.get("bound_frac", 0.01))})
+    opts.update(user)
     for k, v in opts.items():
         problem.add_option(k, v)
-    x, info = problem.solve(x0)
+    zl, zu = multipliers if multipliers is not None else ((), ())
+    x, info = problem.solve(x0, zl=zl, zu=zu)
     problem.close()
     status = int(info["status"])
     msg = info["status_msg"].decode() if isinstance(info["status_msg"], bytes) else str(info["status_msg"])

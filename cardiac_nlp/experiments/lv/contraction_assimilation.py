@@ -38,7 +38,7 @@ from .contraction import (DEFAULT_ALPHA, DEFAULT_LAMBDA, GAMMA_MAX, MAX_GAMMA_IN
 from .contraction_errors import displacement_error, gamma_error, mean_misfits
 from .contraction_passive import PASSIVE_PARAMETERS, fit_passive
 from .data import LVMeasurements
-from .strain_weighting import strain_covariance, strain_noise_prediction, strain_noise_variances
+from .strain_weighting import strain_covariance, strain_noise_conditional, strain_noise_variances
 
 log = logging.getLogger(__name__)
 
@@ -81,8 +81,12 @@ class AssimilationSettings:
     strain_covariance: Any = "identity"
     #: strain noise over the time points: ``independent`` (every point weighed alike), ``bridge`` (the
     #: drift-corrected random walk of speckle tracking: point k's misfit divided by its variance factor v_k) or
-    #: ``bridge-sequential`` (the same noise, predicted from the residual of point k - 1 and subtracted)
+    #: ``bridge-sequential`` (the same noise, predicted from the residual of point k - 1 and subtracted) or
+    #: ``bridge-smoothed`` (the sequential fit, then sweeps refitting each point with the noise predicted from
+    #: the residuals of the points on both sides: block Gauss-Seidel on the joint misfit of all points)
     strain_noise: str = "independent"
+    #: sweeps over the contraction points after the sequential fit, with ``bridge-smoothed``
+    smoothing_sweeps: int = 1
 
     def __post_init__(self):
         if self.representation not in REPRESENTATIONS:
@@ -95,8 +99,16 @@ class AssimilationSettings:
         if not 0 < self.max_gamma_increment <= 0.5:
             raise InputError(f"gamma increment {self.max_gamma_increment} outside (0, 0.5]", field="gamma_increment",
                              fix="Algorithm 1 of the thesis uses 0.02")
+        if not 0 <= self.smoothing_sweeps <= 20:
+            raise InputError(f"{self.smoothing_sweeps} smoothing sweeps outside 0-20", field="smoothing_sweeps",
+                             fix="one sweep takes most of the gain")
         strain_covariance(self.strain_covariance)  # a clear error before any solve
         strain_noise_variances([], self.strain_noise)
+
+    @property
+    def sweeps(self) -> int:
+        """Smoothing sweeps after the sequential fit (``smoothing_sweeps`` with ``bridge-smoothed``, else 0)."""
+        return self.smoothing_sweeps if self.strain_noise == "bridge-smoothed" else 0
 
     def ipopt_options(self) -> dict:
         return {**GAMMA_IPOPT_OPTIONS, **dict(self.ipopt)}
@@ -114,6 +126,8 @@ class PointFit:
     parts: dict  # at the optimum (objective_parts)
     parts_initial: dict  # at the start (the previous point's gamma)
     fit: dict  # FitResult.to_dict() without the field-sized entries
+    #: IPOPT's bound multipliers at the optimum ({"lower": ..., "upper": ...}), the warm start of a refit
+    multipliers: dict | None = None
 
     @property
     def iterations(self) -> int:
@@ -153,6 +167,7 @@ class AssimilationResult:
                          "grad_gamma_sq": p.parts["regularisation"], "objective": p.parts["total"],
                          "I_vol_initial": p.parts_initial["volume"], "I_strain_initial": p.parts_initial["strain"],
                          "volume_mL": p.parts["volume_mL"], "ipopt_iterations": p.iterations,
+                         "ipopt_iterations_per_sweep": p.fit.get("sweep_iterations", [p.iterations]),
                          "evaluations": p.fit.get("evaluations"), "status": p.fit.get("status"),
                          "success": p.fit.get("success"), "wall_s": p.fit.get("wall_s"),
                          "newton_iterations": p.fit.get("counts", {}).get("model", {}).get("newton_iterations"),
@@ -212,18 +227,23 @@ def _passive_stage(model: ContractionModel, meas: LVMeasurements, settings: Assi
 
 def fit_point(model: ContractionModel, meas: LVMeasurements, k: int, settings: AssimilationSettings,
               gamma0: np.ndarray, w_start: np.ndarray, start_inputs: Mapping, material: Mapping,
-              previous_residual: np.ndarray | None = None) -> PointFit:
-    """Fit gamma at point ``k`` from the field ``gamma0``, continuing the state from ``w_start``.
+              residuals: Mapping[int, np.ndarray] | None = None, multipliers: Mapping | None = None) -> PointFit:
+    """Fit gamma at point ``k`` from the field ``gamma0``, continuing the state from ``w_start``;
+    ``multipliers``: the bound multipliers of an earlier fit of this point at ``gamma0``, for IPOPT's warm start
+    (a refit of a smoothing sweep: without them a fresh barrier first moves the start, an optimum of nearly
+    the same problem, into the interior, and the fit takes as long as the first one or longer).
 
-    ``previous_residual``: measured minus model strains of point k - 1; with ``strain_noise =
-    "bridge-sequential"`` point k's strains are corrected by the noise it predicts and weighed by the
-    conditional variance (:func:`~.strain_weighting.strain_noise_prediction`); without it, by the marginal one."""
+    ``residuals``: measured minus model strains of other points (0-based index -> vector); with a strain noise
+    model that conditions on them (``bridge-sequential``, ``bridge-smoothed``) point k's strains are corrected
+    by the noise they predict and weighed by the variance left
+    (:func:`~.strain_weighting.strain_noise_conditional`); without them, by the marginal variance.  A residual
+    entry without a strain (NaN) predicts no noise."""
     strains = meas.strain_vector(k, model.segment_ids)
-    rho, conditional = strain_noise_prediction(meas.times, settings.strain_noise, source=meas.source)
-    variance = strain_noise_variances(meas.times, settings.strain_noise, source=meas.source)[k]
-    if previous_residual is not None and rho[k] != 0.0:
-        strains = strains - rho[k] * np.nan_to_num(np.asarray(previous_residual, float))
-        variance = conditional[k]
+    known = sorted(int(j) for j in (residuals or {}) if int(j) != k)
+    weights, variance = strain_noise_conditional(meas.times, settings.strain_noise, k, known, source=meas.source)
+    for j, w in zip(known, weights):
+        if w != 0.0:
+            strains = strains - w * np.nan_to_num(np.asarray(residuals[j], float))
     problem = contraction_problem(model, pressure=float(meas.pressure_kPa[k]), volume_mL=float(meas.volume_mL[k]),
                                   strains=strains, alpha=settings.alpha,
                                   lam=settings.lam, gamma_max=settings.gamma_max,
@@ -239,17 +259,19 @@ def fit_point(model: ContractionModel, meas: LVMeasurements, k: int, settings: A
     except ConvergenceError as exc:
         raise ConvergenceError(f"point {k + 1}: the forward model fails at the start of the fit ({exc})") from exc
     res = minimize(rf, m0, method="ipopt", hessian=settings.hessian, scaling="none",
-                   options=settings.ipopt_options(), objective_change_tol=GAMMA_OBJECTIVE_CHANGE)
+                   options=settings.ipopt_options(), objective_change_tol=GAMMA_OBJECTIVE_CHANGE,
+                   multipliers=multipliers)
     m = np.asarray(res.x, float)
     w = rf.state(m)
     parts = problem.objective_parts(w, m)
     return PointFit(k, float(meas.times[k]), float(meas.pressure_kPa[k]), problem.gamma_field(m), w.copy(), parts,
-                    initial, _strip(res.to_dict()))
+                    initial, _strip(res.to_dict()), multipliers=res.multipliers)
 
 
 def assimilate(model: ContractionModel, meas: LVMeasurements, settings: AssimilationSettings | None = None, *,
                checkpoint=None, on_point: Callable[[PointFit], None] | None = None) -> AssimilationResult:
-    """Run the workflow of the module docstring on ``meas`` (its time points in order)."""
+    """Run the workflow of the module docstring on ``meas`` (its time points in order); ``on_point`` is called
+    after every point fit, those of the smoothing sweeps included (``PointFit.fit["sweep"]``)."""
     settings = settings or AssimilationSettings()
     started = time.perf_counter()
     n_t = meas.n_times
@@ -271,27 +293,53 @@ def assimilate(model: ContractionModel, meas: LVMeasurements, settings: Assimila
     else:
         w_prev, start = pb.zero_state(), model.unloaded_inputs()
     gamma_prev = np.zeros(nv)
-    residual = (meas.strain_vector(settings.n_passive - 1, model.segment_ids) - model.strain.values(w_prev)
-                if passive_states else None)
-    points: list[PointFit] = []
-    for k in range(settings.n_passive, n_t):
-        uid = f"point-{k + 1:02d}"
+    residuals = {j: meas.strain_vector(j, model.segment_ids) - model.strain.values(np.asarray(w, float))
+                 for j, w in enumerate(passive_states)}
+
+    def inputs(pf: PointFit) -> dict:
+        return pb.with_inputs({"gamma": pf.gamma, "pressure:endo": [pf.pressure],
+                               **{k2: np.atleast_1d(v) for k2, v in material.items()}})
+
+    def fitted(uid: str, k: int, fit: Callable[[], PointFit]) -> PointFit:
+        """Point k's fit from the checkpoint unit ``uid``, or ``fit()`` saved there."""
         if checkpoint is not None and uid in checkpoint:
             rec = checkpoint.load(uid)
-            pf = PointFit(k, rec["time"], rec["pressure"], np.asarray(rec["gamma"]), np.asarray(rec["state"]),
-                          rec["parts"], rec["parts_initial"], rec["fit"])
-        else:
-            pf = fit_point(model, meas, k, settings, gamma_prev, w_prev, start, material, residual)
-            if checkpoint is not None:
-                checkpoint.save(uid, {"time": pf.time, "pressure": pf.pressure, "gamma": pf.gamma, "state": pf.state,
-                                      "parts": pf.parts, "parts_initial": pf.parts_initial, "fit": pf.fit})
+            return PointFit(k, rec["time"], rec["pressure"], np.asarray(rec["gamma"]), np.asarray(rec["state"]),
+                            rec["parts"], rec["parts_initial"], rec["fit"], rec.get("multipliers"))
+        pf = fit()
+        if checkpoint is not None:
+            checkpoint.save(uid, {"time": pf.time, "pressure": pf.pressure, "gamma": pf.gamma, "state": pf.state,
+                                  "parts": pf.parts, "parts_initial": pf.parts_initial, "fit": pf.fit,
+                                  "multipliers": pf.multipliers})
+        return pf
+
+    points: list[PointFit] = []
+    sweeps = settings.sweeps
+    for k in range(settings.n_passive, n_t):
+        past = dict(residuals)
+        pf = fitted(f"point-{k + 1:02d}", k, lambda: fit_point(model, meas, k, settings, gamma_prev, w_prev, start,
+                                                                 material, past))
+        pf.fit["sweep"], pf.fit["sweep_iterations"] = 0, [pf.iterations]
         points.append(pf)
         gamma_prev, w_prev = pf.gamma, pf.state
-        residual = meas.strain_vector(k, model.segment_ids) - model.strain.values(pf.state)
-        start = pb.with_inputs({"gamma": pf.gamma, "pressure:endo": [pf.pressure],
-                                **{k2: np.atleast_1d(v) for k2, v in material.items()}})
+        residuals[k] = meas.strain_vector(k, model.segment_ids) - model.strain.values(pf.state)
+        start = inputs(pf)
         if on_point:
             on_point(pf)
+    for sweep in range(1, sweeps + 1):
+        for i, k in enumerate(range(settings.n_passive, n_t)):
+            old = points[i]
+            others = {j: r for j, r in residuals.items() if j != k}
+            pf = fitted(f"sweep-{sweep}-point-{k + 1:02d}", k,
+                        lambda: fit_point(model, meas, k, settings, old.gamma, old.state, inputs(old), material,
+                                          others, old.multipliers))
+            pf.fit["sweep"], pf.fit["sweep_iterations"] = sweep, old.fit["sweep_iterations"] + [pf.iterations]
+            log.info("point %d, sweep %d: %d IPOPT iterations, max |gamma change| %.3g", k + 1, sweep,
+                     pf.iterations, float(np.max(np.abs(pf.gamma - old.gamma))))
+            points[i] = pf
+            residuals[k] = meas.strain_vector(k, model.segment_ids) - model.strain.values(pf.state)
+            if on_point:
+                on_point(pf)
     return AssimilationResult(settings, meas, dict(material), passive_fit, list(passive_states), points,
                               time.perf_counter() - started)
 

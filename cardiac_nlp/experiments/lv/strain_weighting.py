@@ -42,6 +42,24 @@ point k's measured strains are corrected by rho_k times the residual of the fit 
 model strains: the passive fit's at the first contraction point, where gamma = 0 cannot absorb the noise) and
 weighed by the conditional variance factor; the a, a_f fit of the atrial-systole points keeps the weights 1 / v_k
 of ``bridge``.  A previous point without a strain leaves that entry uncorrected.
+
+A filter uses the past only, yet the strains of point k + 1 say as much about the noise of point k as those of
+point k - 1.  The joint maximum-likelihood fit of all contraction points weighs the stacked residuals by the
+inverse of the bridge covariance C (:func:`strain_noise_covariance`, c_jk above; tridiagonal for equally
+spaced points, where the bridge is Markov), so the part of the joint misfit that depends on point k alone is,
+up to a constant,
+
+    P_kk (r_k - mu_k)^T Sigma^-1 (r_k - mu_k),    mu_k = -sum_(j != k) P_kj r_j / P_kk,    P = C^-1,
+
+with r_j the residual (measured minus model strains) of point j: mu_k is the noise of point k expected from
+the other points and 1 / P_kk the variance factor left (:func:`strain_noise_conditional`, Gaussian
+conditioning on any set of known points; equally spaced, mu_k is the mean of the two neighbours' residuals with
+variance factor 1/2, and conditioning on the points before k gives rho_k and the sequential variance).  The
+sequential fits condition on all points before k, which is the previous point alone when they are equally
+spaced.
+``bridge-smoothed`` therefore runs the sequential fit and then sweeps over the contraction points, refitting
+each with its strains corrected by mu_k from the current residuals of all other points: block Gauss-Seidel on
+the joint misfit, every refit lowering it, with the volumes and the gradient penalty of each point unchanged.
 """
 from __future__ import annotations
 
@@ -61,7 +79,9 @@ NAMED_COVARIANCES = {"identity": np.eye(3), "table-3.1": TABLE_3_1_COVARIANCE}
 #: strain directions per segment, in the order of the observation vectors
 N_DIRECTIONS = 3
 #: models of the strain noise over the time points (module docstring)
-STRAIN_NOISE_MODELS = ("independent", "bridge", "bridge-sequential")
+STRAIN_NOISE_MODELS = ("independent", "bridge", "bridge-sequential", "bridge-smoothed")
+#: the models whose point fits condition the strain noise on the residuals of other points
+CONDITIONED_NOISE_MODELS = ("bridge-sequential", "bridge-smoothed")
 
 
 def cycle_end(times: Sequence[float], t_reference: float = 0.0) -> float:
@@ -101,11 +121,11 @@ def strain_noise_prediction(times: Sequence[float], model: str = "independent", 
                             source: str | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(rho_k, variance factor) per time point for a sequential fit: the expected strain noise of point k is
     rho_k times that of point k - 1, and what remains has covariance (variance factor) Sigma (module docstring).
-    ``bridge-sequential``: the conditional values of the bridge (rho_0 = 0: the reference frame has no noise);
-    the other models: rho = 0 and their :func:`strain_noise_variances`."""
+    ``bridge-sequential`` and ``bridge-smoothed``: the conditional values of the bridge (rho_0 = 0: the
+    reference frame has no noise); the other models: rho = 0 and their :func:`strain_noise_variances`."""
     v = strain_noise_variances(times, model, t_reference, source=source)
     rho = np.zeros(v.size)
-    if model != "bridge-sequential" or v.size < 2:
+    if model not in CONDITIONED_NOISE_MODELS or v.size < 2:
         return rho, v
     k, f, total = _bridge_coordinates(np.asarray(times, float), t_reference)
     j, fj, fk = k[:-1], f[:-1], f[1:]
@@ -114,6 +134,36 @@ def strain_noise_prediction(times: Sequence[float], model: str = "independent", 
     out = v.copy()
     out[1:] = v[1:] - c * c / v[:-1]
     return rho, out
+
+
+def strain_noise_covariance(times: Sequence[float], model: str = "independent", t_reference: float = 0.0, *,
+                            source: str | None = None) -> np.ndarray:
+    """C (n_t x n_t) with Cov(e_j, e_k) = C_jk Sigma: the identity for ``independent``; for the bridge models
+    c_jk = min(j, k) - f_k j - f_j k + f_j f_k N (module docstring), whose diagonal is
+    :func:`strain_noise_variances`."""
+    times = np.asarray(times, float)
+    strain_noise_variances(times, model, t_reference, source=source)  # the model and the times checked
+    if model == "independent":
+        return np.eye(times.size)
+    k, f, total = _bridge_coordinates(times, t_reference)
+    return np.minimum.outer(k, k) - np.outer(k, f) - np.outer(f, k) + total * np.outer(f, f)
+
+
+def strain_noise_conditional(times: Sequence[float], model: str, k: int, known: Sequence[int],
+                             t_reference: float = 0.0, *, source: str | None = None) -> tuple[np.ndarray, float]:
+    """(weights w over ``known``, variance factor) of point ``k``'s strain noise given the noise e_j of the
+    points ``known`` (indices other than k): mean sum_j w_j e_j, covariance (variance factor) Sigma -- Gaussian
+    conditioning on :func:`strain_noise_covariance`.  The models without conditioning, or no known point: no
+    weights and the marginal v_k."""
+    C = strain_noise_covariance(times, model, t_reference, source=source)
+    known = [int(j) for j in known]
+    if k in known:
+        raise ValueError(f"point {k} cannot be conditioned on itself")
+    if model not in CONDITIONED_NOISE_MODELS or not known:
+        return np.zeros(len(known)), float(C[k, k])
+    c = C[k, known]
+    w = np.linalg.solve(C[np.ix_(known, known)], c)
+    return w, float(C[k, k] - c @ w)
 
 
 def strain_covariance(spec) -> np.ndarray | None:
@@ -172,5 +222,6 @@ def strain_whitening(covariance: np.ndarray | None, measured: Sequence[bool],
 
 
 __all__ = ["strain_covariance", "strain_whitening", "strain_noise_variances", "strain_noise_prediction", "cycle_end",
+           "strain_noise_covariance", "strain_noise_conditional", "CONDITIONED_NOISE_MODELS",
            "TABLE_3_1_COVARIANCE",
            "NAMED_COVARIANCES", "STRAIN_NOISE_MODELS"]
