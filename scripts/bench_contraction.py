@@ -60,7 +60,7 @@ def main(argv=None) -> int:
     ap.add_argument("--strain-covariance", default=None,
                     help="strain-misfit weighting of --fit: identity (default), table-3.1 or CC,CR,CL,RR,RL,LL")
     ap.add_argument("--strain-noise", default=None, help="strain noise over the points of --fit: independent "
-                    "(default), bridge or bridge-sequential")
+                    "(default), bridge, bridge-sequential or bridge-smoothed")
     ap.add_argument("--json", help="write the numbers here")
     args = ap.parse_args(argv)
     os.environ.setdefault("OMP_NUM_THREADS", "1")

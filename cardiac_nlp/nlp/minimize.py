@@ -335,7 +335,10 @@ def minimize_ipopt(rf: ReducedFunctional, m0, *, hessian: str = "limited-memory"
     ``multipliers``: bound multipliers ``{"lower": ..., "upper": ...}`` (``FitResult.multipliers`` of an earlier
     fit of the same controls) for a warm start: IPOPT starts from them (``warm_start_init_point``) with its
     pushes off the bounds as small as ``bound_push`` and ``bound_frac``, so that a start at or near an
-    optimum stays there instead of being moved into the interior by a fresh barrier.
+    optimum stays there instead of being moved into the interior by a fresh barrier.  The objective is scaled
+    by 1 / f(x0) unless ``options`` gives ``obj_scaling_factor``: a warm start near an optimum should pass the
+    earlier fit's (its ``settings["ipopt_options"]``), or IPOPT's scaled stopping tests become stricter by
+    f(x0_earlier) / f(x0).
     """
     if hessian not in HESSIANS:
         raise InputError(f"unknown hessian '{hessian}'", field="hessian", fix=f"use {', '.join(HESSIANS)}")
@@ -389,8 +392,6 @@ def _solve_ipopt(rf, obj, x0, lo, hi, hessian, pattern, options, started, stats0
     cb.problem = problem
     opts = dict(IPOPT_DEFAULTS)
     opts["obj_scaling_factor"] = 1.0 / f0 if f0 > ZERO_OBJECTIVE else 1.0
-    if objective_change_tol is not None:
-        opts["acceptable_obj_change_tol"] = float(objective_change_tol) * opts["obj_scaling_factor"]
     if hessian == "limited-memory":
         opts["hessian_approximation"] = "limited-memory"
     user = dict(options or {})
@@ -399,6 +400,8 @@ def _solve_ipopt(rf, obj, x0, lo, hi, hessian, pattern, options, started, stats0
                      "warm_start_bound_push": float(user.get("bound_push", 0.01)),
                      "warm_start_bound_frac": float(user.get("bound_frac", 0.01))})
     opts.update(user)
+    if objective_change_tol is not None and "acceptable_obj_change_tol" not in user:
+        opts["acceptable_obj_change_tol"] = float(objective_change_tol) * opts["obj_scaling_factor"]
     for k, v in opts.items():
         problem.add_option(k, v)
     zl, zu = multipliers if multipliers is not None else ((), ())

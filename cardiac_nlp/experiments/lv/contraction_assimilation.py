@@ -101,7 +101,7 @@ class AssimilationSettings:
                              fix="Algorithm 1 of the thesis uses 0.02")
         if not 0 <= self.smoothing_sweeps <= 20:
             raise InputError(f"{self.smoothing_sweeps} smoothing sweeps outside 0-20", field="smoothing_sweeps",
-                             fix="one sweep takes most of the gain")
+                             fix="use 1 or 2 (the first sweep takes most of the gain)")
         strain_covariance(self.strain_covariance)  # a clear error before any solve
         strain_noise_variances([], self.strain_noise)
 
@@ -227,11 +227,13 @@ def _passive_stage(model: ContractionModel, meas: LVMeasurements, settings: Assi
 
 def fit_point(model: ContractionModel, meas: LVMeasurements, k: int, settings: AssimilationSettings,
               gamma0: np.ndarray, w_start: np.ndarray, start_inputs: Mapping, material: Mapping,
-              residuals: Mapping[int, np.ndarray] | None = None, multipliers: Mapping | None = None) -> PointFit:
+              residuals: Mapping[int, np.ndarray] | None = None, warm_start: PointFit | None = None) -> PointFit:
     """Fit gamma at point ``k`` from the field ``gamma0``, continuing the state from ``w_start``;
-    ``multipliers``: the bound multipliers of an earlier fit of this point at ``gamma0``, for IPOPT's warm start
-    (a refit of a smoothing sweep: without them a fresh barrier first moves the start, an optimum of nearly
-    the same problem, into the interior, and the fit takes as long as the first one or longer).
+    ``warm_start``: an earlier fit of this point (at ``gamma0``), whose bound multipliers start IPOPT and whose
+    objective scaling it keeps (a refit of a smoothing sweep: without the multipliers a fresh barrier first
+    moves the start, an optimum of nearly the same problem, into the interior; with the scaling 1 / f of that
+    near-optimal start the stopping tests would be stricter than the first fit's, and the fit of point 8 of the
+    noisy medium case ran on for over 15 minutes at a flat misfit).
 
     ``residuals``: measured minus model strains of other points (0-based index -> vector); with a strain noise
     model that conditions on them (``bridge-sequential``, ``bridge-smoothed``) point k's strains are corrected
@@ -258,9 +260,14 @@ def fit_point(model: ContractionModel, meas: LVMeasurements, k: int, settings: A
         initial = problem.objective_parts(rf.state(m0), m0)
     except ConvergenceError as exc:
         raise ConvergenceError(f"point {k + 1}: the forward model fails at the start of the fit ({exc})") from exc
+    options, multipliers = settings.ipopt_options(), None
+    if warm_start is not None and warm_start.multipliers:
+        multipliers = warm_start.multipliers
+        scaling = warm_start.fit.get("settings", {}).get("ipopt_options", {}).get("obj_scaling_factor")
+        if scaling is not None:
+            options.setdefault("obj_scaling_factor", float(scaling))
     res = minimize(rf, m0, method="ipopt", hessian=settings.hessian, scaling="none",
-                   options=settings.ipopt_options(), objective_change_tol=GAMMA_OBJECTIVE_CHANGE,
-                   multipliers=multipliers)
+                   options=options, objective_change_tol=GAMMA_OBJECTIVE_CHANGE, multipliers=multipliers)
     m = np.asarray(res.x, float)
     w = rf.state(m)
     parts = problem.objective_parts(w, m)
@@ -332,7 +339,7 @@ def assimilate(model: ContractionModel, meas: LVMeasurements, settings: Assimila
             others = {j: r for j, r in residuals.items() if j != k}
             pf = fitted(f"sweep-{sweep}-point-{k + 1:02d}", k,
                         lambda: fit_point(model, meas, k, settings, old.gamma, old.state, inputs(old), material,
-                                          others, old.multipliers))
+                                          others, old))
             pf.fit["sweep"], pf.fit["sweep_iterations"] = sweep, old.fit["sweep_iterations"] + [pf.iterations]
             log.info("point %d, sweep %d: %d IPOPT iterations, max |gamma change| %.3g", k + 1, sweep,
                      pf.iterations, float(np.max(np.abs(pf.gamma - old.gamma))))
