@@ -87,15 +87,18 @@ def plot_pv_loop(path, pressures, measured_mL, model_mL, *, n_passive: int = 0, 
 
 
 def plot_misfits(path, rows: Sequence[Mapping]) -> None:
-    """Strain (I_strain) and volume (I_vol) misfits per contraction point: start (dotted) and optimum."""
+    """Strain (I_strain) and volume (I_vol) misfits per contraction point: start (dotted) and optimum; after
+    smoothing sweeps the start is the point's gamma of the sweep before."""
     plt = pyplot()
     k = [r["point"] for r in rows]
+    swept = any(len(r.get("ipopt_iterations_per_sweep") or []) > 1 for r in rows)
+    start = "the previous sweep's gamma" if swept else "previous gamma"
     fig, ax = plt.subplots(figsize=(7, 4))
     ax.semilogy(k, [max(r["I_strain_initial"], 1e-16) for r in rows], ":o", color="tab:blue",
-                label="strain, start (previous gamma)")
+                label=f"strain, start ({start})")
     ax.semilogy(k, [max(r["I_strain"], 1e-16) for r in rows], "-o", color="tab:blue", label="strain, optimum")
     ax.semilogy(k, [max(r["I_vol_initial"], 1e-16) for r in rows], ":s", color="tab:red",
-                label="volume, start (previous gamma)")
+                label=f"volume, start ({start})")
     ax.semilogy(k, [max(r["I_vol"], 1e-16) for r in rows], "-s", color="tab:red", label="volume, optimum")
     ax.set_xlabel("time point")
     ax.set_ylabel("misfit  I_strain, I_vol")
