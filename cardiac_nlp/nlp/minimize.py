@@ -348,9 +348,8 @@ def minimize_ipopt(rf: ReducedFunctional, m0, *, hessian: str = "limited-memory"
     pattern = _hessian_pattern(rf, hessian)
     m0, sc, x0, lo, hi = _start(rf, m0, scaling, reference)
     obj = _Objective(rf, sc, gradient, fd_step)
-    if multipliers is not None:
-        d = sc.dm_dx(interior_start(x0, lo, hi, options))
-        multipliers = (rf.controls.join(multipliers["lower"]) * d, rf.controls.join(multipliers["upper"]) * d)
+    if multipliers is not None:  # in the controls' units; _solve_ipopt converts them to IPOPT's
+        multipliers = (rf.controls.join(multipliers["lower"]), rf.controls.join(multipliers["upper"]))
     try:
         return _solve_ipopt(rf, obj, x0, lo, hi, hessian, pattern, options, started, stats0, objective_change_tol,
                             multipliers)
@@ -404,7 +403,11 @@ def _solve_ipopt(rf, obj, x0, lo, hi, hessian, pattern, options, started, stats0
         opts["acceptable_obj_change_tol"] = float(objective_change_tol) * opts["obj_scaling_factor"]
     for k, v in opts.items():
         problem.add_option(k, v)
-    zl, zu = multipliers if multipliers is not None else ((), ())
+    if multipliers is not None:  # dm/dx at the (pushed) start turns multipliers in m into multipliers in x
+        d = sc.dm_dx(x0)
+        zl, zu = multipliers[0] * d, multipliers[1] * d
+    else:
+        zl, zu = (), ()
     x, info = problem.solve(x0, zl=zl, zu=zu)
     problem.close()
     status = int(info["status"])

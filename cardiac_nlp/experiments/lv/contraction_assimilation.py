@@ -293,19 +293,23 @@ def assimilate(model: ContractionModel, meas: LVMeasurements, settings: Assimila
     material, passive_fit, passive_states = _passive_stage(model, meas, settings, checkpoint)
     pb = model.mechanics
     nv = model.n_vertices
+
+    def inputs(gamma: np.ndarray, pressure: float) -> dict:
+        """The forward model's inputs at gamma and endocardial pressure, with the fitted material."""
+        return pb.with_inputs({"gamma": gamma, "pressure:endo": [float(pressure)],
+                               **{k2: np.atleast_1d(v) for k2, v in material.items()}})
+
+    def residual(j: int, w: np.ndarray) -> np.ndarray:
+        """Measured minus model strains of point j at the state w."""
+        return meas.strain_vector(j, model.segment_ids) - model.strain.values(np.asarray(w, float))
+
     if passive_states:
         w_prev = np.asarray(passive_states[-1], float)
-        start = pb.with_inputs({"gamma": np.zeros(nv), "pressure:endo": [float(meas.pressure_kPa[settings.n_passive - 1])],
-                                **{k: np.atleast_1d(v) for k, v in material.items()}})
+        start = inputs(np.zeros(nv), meas.pressure_kPa[settings.n_passive - 1])
     else:
         w_prev, start = pb.zero_state(), model.unloaded_inputs()
     gamma_prev = np.zeros(nv)
-    residuals = {j: meas.strain_vector(j, model.segment_ids) - model.strain.values(np.asarray(w, float))
-                 for j, w in enumerate(passive_states)}
-
-    def inputs(pf: PointFit) -> dict:
-        return pb.with_inputs({"gamma": pf.gamma, "pressure:endo": [pf.pressure],
-                               **{k2: np.atleast_1d(v) for k2, v in material.items()}})
+    residuals = {j: residual(j, w) for j, w in enumerate(passive_states)}
 
     def fitted(uid: str, k: int, fit: Callable[[], PointFit]) -> PointFit:
         """Point k's fit from the checkpoint unit ``uid``, or ``fit()`` saved there."""
@@ -321,30 +325,28 @@ def assimilate(model: ContractionModel, meas: LVMeasurements, settings: Assimila
         return pf
 
     points: list[PointFit] = []
-    sweeps = settings.sweeps
     for k in range(settings.n_passive, n_t):
-        past = dict(residuals)
         pf = fitted(f"point-{k + 1:02d}", k, lambda: fit_point(model, meas, k, settings, gamma_prev, w_prev, start,
-                                                                 material, past))
+                                                                 material, residuals))
         pf.fit["sweep"], pf.fit["sweep_iterations"] = 0, [pf.iterations]
         points.append(pf)
         gamma_prev, w_prev = pf.gamma, pf.state
-        residuals[k] = meas.strain_vector(k, model.segment_ids) - model.strain.values(pf.state)
-        start = inputs(pf)
+        residuals[k] = residual(k, pf.state)
+        start = inputs(pf.gamma, pf.pressure)
         if on_point:
             on_point(pf)
-    for sweep in range(1, sweeps + 1):
+    for sweep in range(1, settings.sweeps + 1):
         for i, k in enumerate(range(settings.n_passive, n_t)):
             old = points[i]
             others = {j: r for j, r in residuals.items() if j != k}
             pf = fitted(f"sweep-{sweep}-point-{k + 1:02d}", k,
-                        lambda: fit_point(model, meas, k, settings, old.gamma, old.state, inputs(old), material,
-                                          others, old))
+                        lambda: fit_point(model, meas, k, settings, old.gamma, old.state,
+                                          inputs(old.gamma, old.pressure), material, others, old))
             pf.fit["sweep"], pf.fit["sweep_iterations"] = sweep, old.fit["sweep_iterations"] + [pf.iterations]
             log.info("point %d, sweep %d: %d IPOPT iterations, max |gamma change| %.3g", k + 1, sweep,
                      pf.iterations, float(np.max(np.abs(pf.gamma - old.gamma))))
             points[i] = pf
-            residuals[k] = meas.strain_vector(k, model.segment_ids) - model.strain.values(pf.state)
+            residuals[k] = residual(k, pf.state)
             if on_point:
                 on_point(pf)
     return AssimilationResult(settings, meas, dict(material), passive_fit, list(passive_states), points,
