@@ -187,6 +187,58 @@ def test_passive_misfit_gradient_and_recovery_of_a_and_a_f(tiny_model):
     tiny_model.set_material(PAPER2_MATERIAL)
 
 
+class _NoisyExponentialFit:
+    """Least squares a exp(a_f t) against noisy data (a residual left at the optimum, so Gauss-Newton converges
+    linearly) whose misfit values carry a relative rounding of ``rounding``, as a misfit of states solved to a
+    Newton tolerance does; the gradient and Gauss-Newton matrix are exact."""
+
+    def __new__(cls, rounding: float):
+        import hashlib
+
+        from cardiac_nlp.nlp.controls import Controls
+        from cardiac_nlp.nlp.reduced import Evaluation, ReducedFunctional
+
+        class Fit(ReducedFunctional):
+            supports_gauss_newton = True
+
+            def __init__(self):
+                super().__init__(Controls(["a", "a_f"], lower=0.0, upper=np.inf))
+                self.t = np.linspace(0.1, 1.0, 12)
+                self.y = 1.3 * np.exp(2.6 * self.t) + np.random.default_rng(3).normal(0.0, 5.0, self.t.size)
+                self.values = 0
+
+            def compute(self, m, *, gradient, gauss_newton):
+                self.values += 1
+                e = np.exp(m[1] * self.t)
+                r = m[0] * e - self.y
+                J = np.column_stack([e, m[0] * self.t * e])
+                h = int.from_bytes(hashlib.sha1(np.asarray(m, float).tobytes()).digest()[:8], "little") / 2 ** 63 - 1
+                return Evaluation(float(r @ r) * (1 + rounding * h), 2 * J.T @ r if gradient else None,
+                                  2 * J.T @ J if gauss_newton else None)
+
+        return Fit()
+
+
+def test_passive_fit_stops_at_the_rounding_level_of_its_misfit():
+    """The a, a_f fit ends once the misfit has stopped changing (acceptable_tol 1e-4, change 1e-7) instead of
+    line-searching on rounding (seed 3 of the noisy medium ventricle: 13 iterations in 23 min)."""
+    from cardiac_nlp.experiments.lv.contraction_passive import PASSIVE_IPOPT_OPTIONS
+    from cardiac_nlp.nlp.minimize import minimize
+
+    def fit(rounding, options):
+        rf = _NoisyExponentialFit(rounding)
+        res = minimize(rf, [1.0, 2.0], method="ipopt", hessian="gauss-newton", scaling="log", options=options)
+        return res, rf.values
+
+    exact, _ = fit(0.0, {"tol": 1e-12, "max_iter": 200})
+    noisy, n_noisy = fit(1e-8, PASSIVE_IPOPT_OPTIONS)
+    tight, n_tight = fit(1e-8, {**PASSIVE_IPOPT_OPTIONS, "acceptable_tol": 1e-6, "acceptable_obj_change_tol": 1e-8})
+    assert noisy.success and noisy.iterations <= 8
+    for k in ("a", "a_f"):  # a, a_f correlated by -0.99 here (0.39 on the ventricle): 5e-4 off the optimum
+        assert noisy.params[k] == pytest.approx(exact.params[k], rel=1e-3)
+    assert tight.iterations >= 2 * noisy.iterations and n_tight >= 2 * n_noisy
+
+
 def test_bridge_noise_model_weighs_each_point_by_its_variance(tiny_data, monkeypatch):
     """With ``strain_noise = "bridge"`` the gamma fit of point k is built with v_k of the drift-corrected walk."""
     from cardiac_nlp.experiments.lv import contraction_assimilation as ca

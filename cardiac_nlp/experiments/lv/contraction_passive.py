@@ -40,13 +40,17 @@ from .contraction import INTERMEDIATE_RTOL, MAX_HALVINGS, MAX_PRESSURE_INCREMENT
 #: the estimated parameters (the exponents b, b_f stay fixed, thesis §3.2.7)
 PASSIVE_PARAMETERS = ("a", "a_f")
 #: IPOPT options of the a, a_f fit.  Thesis §3.3 stops the passive fit when the misfit changes by less than 1e-9;
-#: here an iterate whose objective changes by less than 1e-8 of itself ends the fit once its optimality error is
+#: here an iterate whose objective changes by less than 1e-7 of itself ends the fit once its optimality error is
 #: below acceptable_tol.  The gradient (in log parameters, of the misfit scaled by its start value) is exact
 #: only to the Newton tolerance of the states: on the medium ventricle the noisy data's optimality error stalls
 #: above 1e-10 with the misfit constant to 7 digits (18 evaluations and no end with tol = 1e-10), and clean data
 #: at the true a, a_f (misfit 5e-20, no scaling) give 2e-10, which sent IPOPT into line searches on rounding
-#: (443 s).  tol = 1e-8 is a step of 1e-8 in log a, log a_f.
-PASSIVE_IPOPT_OPTIONS = {"tol": 1e-8, "acceptable_tol": 1e-6, "acceptable_obj_change_tol": 1e-8, "acceptable_iter": 1,
+#: (443 s).  On the noisy data of seed 3 it stalls at 3.3e-6: iteration 2 changed the misfit by 6e-8 of itself,
+#: and the next 11 iterations took steps of 6e-7 and less, each after 6 or more line-search trials at the
+#: misfit's rounding level (23 min instead of 1.5).  acceptable_tol = 1e-4 is a step of about 1e-4 in log a,
+#: log a_f, 300 times below the spread of the noisy estimates (a = 1.25-1.33 kPa over seeds 0-4); tol = 1e-8 a
+#: step of 1e-8.
+PASSIVE_IPOPT_OPTIONS = {"tol": 1e-8, "acceptable_tol": 1e-4, "acceptable_obj_change_tol": 1e-7, "acceptable_iter": 1,
                          "max_iter": 100}
 #: bounds of the estimated parameters (kPa).  The fit runs in log variables, which keep them positive; finite
 #: bounds would add a barrier term that moves IPOPT off a start that is already optimal (medium ventricle, clean
