@@ -46,10 +46,10 @@ PASSIVE_PARAMETERS = ("a", "a_f")
 #: above 1e-10 with the misfit constant to 7 digits (18 evaluations and no end with tol = 1e-10), and clean data
 #: at the true a, a_f (misfit 5e-20, no scaling) give 2e-10, which sent IPOPT into line searches on rounding
 #: (443 s).  On the noisy data of seed 3 it stalls at 3.3e-6: iteration 2 changed the misfit by 6e-8 of itself,
-#: and the next 11 iterations took steps of 6e-7 and less, each after 6 or more line-search trials at the
-#: misfit's rounding level (23 min instead of 1.5).  acceptable_tol = 1e-4 is a step of about 1e-4 in log a,
-#: log a_f, 300 times below the spread of the noisy estimates (a = 1.25-1.33 kPa over seeds 0-4); tol = 1e-8 a
-#: step of 1e-8.
+#: and the next 11 iterations took steps of 6e-7 and less, with about 10 line-search trials each at the misfit's
+#: rounding level (23 min; 2 iterations in 1.0 min with these options).  acceptable_tol = 1e-4 is a
+#: step of about 1e-4 in log a, log a_f, 300 times below the spread of the noisy estimates (a = 1.24-1.33 kPa
+#: on seeds 0, 1, 3 and 4); tol = 1e-8 a step of 1e-8.
 PASSIVE_IPOPT_OPTIONS = {"tol": 1e-8, "acceptable_tol": 1e-4, "acceptable_obj_change_tol": 1e-7, "acceptable_iter": 1,
                          "max_iter": 100}
 #: bounds of the estimated parameters (kPa).  The fit runs in log variables, which keep them positive; finite
