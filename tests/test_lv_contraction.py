@@ -8,6 +8,7 @@ Default tests run on a 62-vertex human-sized ellipsoid (resolution 4,8,1) and th
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import types
 
@@ -18,7 +19,9 @@ from cardiac_nlp.cli.main import main
 from cardiac_nlp.experiments.lv import contraction as lv
 from cardiac_nlp.experiments.lv import contraction_errors as ce
 from cardiac_nlp.experiments.lv import contraction_synthetic as cs
+from cardiac_nlp.nlp.controls import Controls
 from cardiac_nlp.nlp.lcurve import l_corner
+from cardiac_nlp.nlp.reduced import Evaluation, ReducedFunctional
 
 TINY = (4, 8, 1)
 
@@ -187,36 +190,28 @@ def test_passive_misfit_gradient_and_recovery_of_a_and_a_f(tiny_model):
     tiny_model.set_material(PAPER2_MATERIAL)
 
 
-class _NoisyExponentialFit:
+class _NoisyExponentialFit(ReducedFunctional):
     """Least squares a exp(a_f t) against noisy data (a residual left at the optimum, so Gauss-Newton converges
     linearly) whose misfit values carry a relative rounding of ``rounding``, as a misfit of states solved to a
     Newton tolerance does; the gradient and Gauss-Newton matrix are exact."""
 
-    def __new__(cls, rounding: float):
-        import hashlib
+    supports_gauss_newton = True
 
-        from cardiac_nlp.nlp.controls import Controls
-        from cardiac_nlp.nlp.reduced import Evaluation, ReducedFunctional
+    def __init__(self, rounding: float):
+        super().__init__(Controls(["a", "a_f"], lower=0.0, upper=np.inf))
+        self.rounding = rounding
+        self.t = np.linspace(0.1, 1.0, 12)
+        self.y = 1.3 * np.exp(2.6 * self.t) + np.random.default_rng(3).normal(0.0, 5.0, self.t.size)
+        self.values = 0
 
-        class Fit(ReducedFunctional):
-            supports_gauss_newton = True
-
-            def __init__(self):
-                super().__init__(Controls(["a", "a_f"], lower=0.0, upper=np.inf))
-                self.t = np.linspace(0.1, 1.0, 12)
-                self.y = 1.3 * np.exp(2.6 * self.t) + np.random.default_rng(3).normal(0.0, 5.0, self.t.size)
-                self.values = 0
-
-            def compute(self, m, *, gradient, gauss_newton):
-                self.values += 1
-                e = np.exp(m[1] * self.t)
-                r = m[0] * e - self.y
-                J = np.column_stack([e, m[0] * self.t * e])
-                h = int.from_bytes(hashlib.sha1(np.asarray(m, float).tobytes()).digest()[:8], "little") / 2 ** 63 - 1
-                return Evaluation(float(r @ r) * (1 + rounding * h), 2 * J.T @ r if gradient else None,
-                                  2 * J.T @ J if gauss_newton else None)
-
-        return Fit()
+    def compute(self, m, *, gradient, gauss_newton):
+        self.values += 1
+        e = np.exp(m[1] * self.t)
+        r = m[0] * e - self.y
+        J = np.column_stack([e, m[0] * self.t * e])
+        h = int.from_bytes(hashlib.sha1(np.asarray(m, float).tobytes()).digest()[:8], "little") / 2 ** 63 - 1
+        return Evaluation(float(r @ r) * (1 + self.rounding * h), 2 * J.T @ r if gradient else None,
+                          2 * J.T @ J if gauss_newton else None)
 
 
 def test_passive_fit_stops_at_the_rounding_level_of_its_misfit():
