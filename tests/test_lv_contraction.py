@@ -202,10 +202,8 @@ class _NoisyExponentialFit(ReducedFunctional):
         self.rounding = rounding
         self.t = np.linspace(0.1, 1.0, 12)
         self.y = 1.3 * np.exp(2.6 * self.t) + np.random.default_rng(3).normal(0.0, 5.0, self.t.size)
-        self.values = 0
 
     def compute(self, m, *, gradient, gauss_newton):
-        self.values += 1
         e = np.exp(m[1] * self.t)
         r = m[0] * e - self.y
         J = np.column_stack([e, m[0] * self.t * e])
@@ -223,7 +221,7 @@ def test_passive_fit_stops_at_the_rounding_level_of_its_misfit():
     def fit(rounding, options):
         rf = _NoisyExponentialFit(rounding)
         res = minimize(rf, [1.0, 2.0], method="ipopt", hessian="gauss-newton", scaling="log", options=options)
-        return res, rf.values
+        return res, rf.evaluations
 
     exact, _ = fit(0.0, {"tol": 1e-12, "max_iter": 200})
     noisy, n_noisy = fit(1e-8, PASSIVE_IPOPT_OPTIONS)
