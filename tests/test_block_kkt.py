@@ -83,8 +83,9 @@ def test_block_solve_and_inertia_match_dense_linear_algebra(symmetric_core):
     np.testing.assert_allclose(x, np.linalg.solve(A, b), rtol=1e-8, atol=1e-10)
 
 
-def test_states_of_one_pattern_share_its_analysis_and_ordering():
-    A, ia, ja, a, n_x, glob = _kkt(seed=11, states=4, shared_pattern=True)
+@pytest.mark.parametrize("symmetric_core", [True, False])
+def test_states_of_one_pattern_share_its_analysis_and_ordering(symmetric_core):
+    A, ia, ja, a, n_x, glob = _kkt(seed=11, states=4, shared_pattern=True, symmetric_core=symmetric_core)
     owner, system = _system(A, ia, ja, n_x, glob)
     assert len({id(b.J.pattern) for b in system.blocks}) == 1
     # the states lie in the matrix alike: one copy of their relative positions and Hessian pattern
@@ -93,7 +94,12 @@ def test_states_of_one_pattern_share_its_analysis_and_ordering():
     assert all(b.H_pos is first.H_pos and np.shares_memory(b.H.indices, first.H.indices) for b in system.blocks)
     status, negative = system.factorize(a, ia, ja)
     assert status == _OK and negative == int((np.linalg.eigvalsh(A) < 0).sum())
-    assert list(system.blocks[0].J.pattern.orderings) == [-2]
+    # one PARDISO analysis for the pattern, a numeric factor slot per state
+    pattern = system.blocks[0].J.pattern
+    mtype = -2 if symmetric_core else 11
+    assert list(pattern.handles) == [mtype] and pattern.handles[mtype][0].factors == 4
+    assert sorted(b.J.solver.slot for b in system.blocks) == [1, 2, 3, 4]
+    assert all(b.J.solver.handle is pattern.handles[mtype][0] for b in system.blocks)
     b = np.random.default_rng(3).standard_normal((A.shape[0], 2))
     np.testing.assert_allclose(system.solve(b), np.linalg.solve(A, b), rtol=1e-8, atol=1e-10)
 

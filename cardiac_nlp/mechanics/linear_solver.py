@@ -115,8 +115,10 @@ class MKLPardiso:
         return cls._lib
 
     def __init__(self, indptr: np.ndarray, indices: np.ndarray, mtype: int, data: np.ndarray,
-                 single: bool = False, settings: dict[int, int] | None = None, perm: np.ndarray | None = None):
+                 single: bool = False, settings: dict[int, int] | None = None, perm: np.ndarray | None = None,
+                 factors: int = 1):
         self.fn = self.library()
+        self.factors = int(factors)  # PARDISO's maxfct: numeric factors of this pattern held at once
         self.mtype = mtype
         self.dtype = np.float32 if single else np.float64
         self.n = len(indptr) - 1
@@ -143,25 +145,26 @@ class MKLPardiso:
         self._alive = False
         # the analysis reads the values too (weighted matching and scaling of the non-symmetric case)
         self._data = self._values(data)
+        self._slots: dict[int, np.ndarray] = {}  # the matrix of each factor slot (> 1), for phase 33
         z = np.zeros(1, dtype=self.dtype)
         self._call(11, self._data, z, z, 1)
         self._alive = True
 
-    def _call(self, phase: int, data, b, x, nrhs: int):
+    def _call(self, phase: int, data, b, x, nrhs: int, slot: int = 1):
         # one MKL thread for PARDISO: its OpenMP-parallel phases crash (segmentation fault) on these tangents
         # when MKL runs several threads (reproduced with MKL 2026.2 on 2 cores); the kernels and assembly keep
         # their own threads
         previous = self._threads(1) if self._threads is not None else None
         try:
-            self._call_pardiso(phase, data, b, x, nrhs)
+            self._call_pardiso(phase, data, b, x, nrhs, slot)
         finally:
             if previous is not None:
                 self._threads(previous)
 
-    def _call_pardiso(self, phase: int, data, b, x, nrhs: int):
+    def _call_pardiso(self, phase: int, data, b, x, nrhs: int, slot: int = 1):
         err = ctypes.c_int32(0)
-        one = ctypes.c_int32(1)
-        self.fn(self.pt.ctypes.data_as(ctypes.POINTER(ctypes.c_int64)), ctypes.byref(one), ctypes.byref(one),
+        self.fn(self.pt.ctypes.data_as(ctypes.POINTER(ctypes.c_int64)), ctypes.byref(ctypes.c_int32(self.factors)),
+                ctypes.byref(ctypes.c_int32(slot)),
                 ctypes.byref(ctypes.c_int32(self.mtype)), ctypes.byref(ctypes.c_int32(phase)),
                 ctypes.byref(ctypes.c_int32(self.n)), None if data is None else data.ctypes.data,
                 self.indptr.ctypes.data, self.indices.ctypes.data, self.perm.ctypes.data,
@@ -179,25 +182,29 @@ class MKLPardiso:
             raise SolverError("tangent matrix entries overflow single precision")
         return values
 
-    def factorize(self, data: np.ndarray) -> int:
+    def factorize(self, data: np.ndarray, slot: int = 1) -> int:
+        """Numeric factorisation of ``data`` into factor ``slot`` (1 ... ``factors``)."""
         data = self._values(data)
         z = np.zeros(1, dtype=self.dtype)
-        self._call(22, data, z, z, 1)
-        if self.mtype == -2 and self.iparm[20] == 0 and self.iparm[13] > 0:
+        self._call(22, data, z, z, 1, slot)
+        if self.mtype == -2 and self.iparm[20] == 0 and self.iparm[13] > 0 and self.factors == 1:
             self.iparm[20] = 1  # a perturbed 1x1 pivot: Bunch-Kaufman from here on
             self._call(12, data, z, z, 1)
-        self._data = data  # PARDISO's iterative refinement reads the matrix during phase 33
+        if slot == 1:
+            self._data = data  # PARDISO's iterative refinement reads the matrix during phase 33
+        else:
+            self._slots[slot] = data
         self.generation += 1
         return self.generation
 
-    def solve(self, b: np.ndarray, transpose: bool = False) -> np.ndarray:
+    def solve(self, b: np.ndarray, transpose: bool = False, slot: int = 1) -> np.ndarray:
         b = np.asarray(b, dtype=float)
         nrhs = 1 if b.ndim == 1 else b.shape[1]
         bf = np.asfortranarray(b, dtype=self.dtype)
         x = np.zeros_like(bf, order="F")
         self.iparm[11] = 2 if transpose else 0
         try:
-            self._call(33, self._data, bf, x, nrhs)
+            self._call(33, self._data if slot == 1 else self._slots[slot], bf, x, nrhs, slot)
         finally:
             self.iparm[11] = 0
         return np.ascontiguousarray(x, dtype=float)
