@@ -1,8 +1,10 @@
 """The block-elimination KKT solver against dense linear algebra on small augmented systems.
 
 The matrices have IPOPT's layout: variables first (each state's dofs, an output variable that only its
-own equilibrium rows feed, the shared controls), then one constraint per state variable; the upper
-triangle is passed in 1-based CSR with every diagonal entry present, as IPOPT passes it.
+own equilibrium rows feed, the shared controls), then one constraint per state variable.  They are passed
+as IPOPT passes them to MA27: 1-based triplets of the lower triangle, the Hessian block first, then a
+second entry on every diagonal position (IPOPT's barrier and regularisation diagonal, here part of the
+value), then the constraint rows.
 """
 import numpy as np
 import pytest
@@ -12,8 +14,9 @@ from cardiac_nlp.nlp.block_kkt import _OK, _SINGULAR, BlockEliminationKKT, _Syst
 
 
 def _kkt(seed=0, states=3, dofs=7, controls=2, symmetric_core=True, delta_c=0.0, shared_pattern=False):
-    """(dense augmented matrix, upper CSR 1-based ia, ja, values, n_variables, control indices); with
-    ``shared_pattern`` every state's tangent and Hessian have the same sparsity (one mesh), other values."""
+    """(dense augmented matrix, triplets irn, jcn (1-based, lower), values, n_variables, control indices);
+    with ``shared_pattern`` every state's tangent and Hessian have the same sparsity (one mesh), other
+    values."""
     rng = np.random.default_rng(seed)
     tangent_pattern = sp.random(dofs, dofs, density=0.4, random_state=seed).toarray() != 0
     hessian_pattern = sp.random(dofs + 1, dofs + 1, density=0.3, random_state=seed + 1).toarray() != 0
@@ -57,23 +60,32 @@ def _kkt(seed=0, states=3, dofs=7, controls=2, symmetric_core=True, delta_c=0.0,
     A[n_x:, n_x:] = -delta_c * np.eye(n_c)
     mask |= np.eye(n, dtype=bool)
     mask &= (A != 0) | np.eye(n, dtype=bool)
-    upper = sp.csr_matrix((A[np.triu(mask)], np.nonzero(np.triu(mask))), shape=(n, n))
-    upper.sort_indices()
-    return A, upper.indptr + 1, upper.indices + 1, upper.data.copy(), n_x, glob
+    rows, cols = np.nonzero(np.tril(mask))
+    values = A[rows, cols].copy()
+    hessian = cols < n_x  # variable columns: the Hessian block and the constraint rows against variables
+    hessian &= rows < n_x
+    diag = np.arange(n)
+    share = rng.random(n)  # the diagonal in two entries, as IPOPT's W and its barrier diagonal
+    values[rows == cols] *= share[rows[rows == cols]]
+    order = np.concatenate([np.flatnonzero(hessian), [len(rows) + i for i in range(n)], np.flatnonzero(~hessian)])
+    rows = np.concatenate([rows, diag])[order]
+    cols = np.concatenate([cols, diag])[order]
+    values = np.concatenate([values, np.diag(A) * (1 - share)])[order]
+    return A, (rows + 1).astype(np.int32), (cols + 1).astype(np.int32), values, n_x, glob
 
 
-def _system(A, ia, ja, n_x, glob):
+def _system(A, irn, jcn, n_x, glob):
     owner = BlockEliminationKKT(n_x, A.shape[0] - n_x, glob)
-    return owner, _System(owner, A.shape[0], ia, ja)
+    return owner, _System(owner, A.shape[0], irn, jcn)
 
 
 @pytest.mark.parametrize("symmetric_core", [True, False])
 def test_block_solve_and_inertia_match_dense_linear_algebra(symmetric_core):
-    A, ia, ja, a, n_x, glob = _kkt(symmetric_core=symmetric_core)
-    owner, system = _system(A, ia, ja, n_x, glob)
+    A, irn, jcn, a, n_x, glob = _kkt(symmetric_core=symmetric_core)
+    owner, system = _system(A, irn, jcn, n_x, glob)
     assert system.mode == "blocks" and owner.counts["blocks"] == 3 and owner.counts["coupling"] == len(glob)
     assert all(len(b.J.rr) == 1 for b in system.blocks)  # the output row is split off the core
-    status, negative = system.factorize(a, ia, ja)
+    status, negative = system.factorize(a.copy(), irn, jcn)
     assert status == _OK and owner.counts["block_factorizations"] == 1
     assert negative == int((np.linalg.eigvalsh(A) < 0).sum())
     assert owner.counts["symmetric_cores"] == (3 if symmetric_core else 0)
@@ -85,14 +97,14 @@ def test_block_solve_and_inertia_match_dense_linear_algebra(symmetric_core):
 
 @pytest.mark.parametrize("symmetric_core", [True, False])
 def test_states_of_one_pattern_share_its_analysis_and_ordering(symmetric_core):
-    A, ia, ja, a, n_x, glob = _kkt(seed=11, states=4, shared_pattern=True, symmetric_core=symmetric_core)
-    owner, system = _system(A, ia, ja, n_x, glob)
+    A, irn, jcn, a, n_x, glob = _kkt(seed=11, states=4, shared_pattern=True, symmetric_core=symmetric_core)
+    owner, system = _system(A, irn, jcn, n_x, glob)
     assert len({id(b.J.pattern) for b in system.blocks}) == 1
     # the states lie in the matrix alike: one copy of their relative positions and Hessian pattern
     assert len({id(b.J.core_a) for b in system.blocks}) == 1 and len({b.J.base for b in system.blocks}) == 4
     first = system.blocks[0]
     assert all(b.H_pos is first.H_pos and np.shares_memory(b.H.indices, first.H.indices) for b in system.blocks)
-    status, negative = system.factorize(a, ia, ja)
+    status, negative = system.factorize(a.copy(), irn, jcn)
     assert status == _OK and negative == int((np.linalg.eigvalsh(A) < 0).sum())
     # one PARDISO analysis for the pattern, a numeric factor slot per state
     pattern = system.blocks[0].J.pattern
@@ -105,23 +117,22 @@ def test_states_of_one_pattern_share_its_analysis_and_ordering(symmetric_core):
 
 
 def test_inertia_counts_an_indefinite_reduced_hessian():
-    A, ia, ja, a, n_x, glob = _kkt(seed=3)
-    rows = np.repeat(np.arange(A.shape[0]), np.diff(ia)) + 1
+    A, irn, jcn, a, n_x, glob = _kkt(seed=3)
     a = a.copy()
-    for g in glob:  # a negative curvature in one control direction
-        a[(rows == g + 1) & (ja == g + 1)] -= 1e3
+    for g in glob:  # a negative curvature in one control direction (on the first of its diagonal entries)
+        a[np.flatnonzero((irn == g + 1) & (jcn == g + 1))[0]] -= 1e3
     A = A.copy()
     A[glob, glob] -= 1e3
-    owner, system = _system(A, ia, ja, n_x, glob)
-    status, negative = system.factorize(a, ia, ja)
+    owner, system = _system(A, irn, jcn, n_x, glob)
+    status, negative = system.factorize(a.copy(), irn, jcn)
     assert status == _OK
     assert negative == int((np.linalg.eigvalsh(A) < 0).sum()) > A.shape[0] - n_x
 
 
 def test_regularised_constraints_fall_back_to_the_whole_matrix():
-    A, ia, ja, a, n_x, glob = _kkt(seed=5, delta_c=1e-6)
-    owner, system = _system(A, ia, ja, n_x, glob)
-    status, negative = system.factorize(a, ia, ja)
+    A, irn, jcn, a, n_x, glob = _kkt(seed=5, delta_c=1e-6)
+    owner, system = _system(A, irn, jcn, n_x, glob)
+    status, negative = system.factorize(a.copy(), irn, jcn)
     assert status == _OK and owner.counts["general_factorizations"] == 1
     assert negative == int((np.linalg.eigvalsh(A) < 0).sum())
     b = np.random.default_rng(2).standard_normal((A.shape[0], 2))
@@ -129,22 +140,34 @@ def test_regularised_constraints_fall_back_to_the_whole_matrix():
 
 
 def test_singular_state_jacobian_is_reported_to_ipopt_as_singular():
-    A, ia, ja, a, n_x, glob = _kkt(seed=7)
-    rows = np.repeat(np.arange(A.shape[0]), np.diff(ia))
-    cols = ja - 1
+    A, irn, jcn, a, n_x, glob = _kkt(seed=7)
     a = a.copy()
     # zero the first state's equilibrium row 0 against its dofs and controls: J_1 loses rank
-    a[(rows < 8) & (cols == n_x)] = 0.0
-    owner, system = _system(A, ia, ja, n_x, glob)
-    status, _ = system.factorize(a, ia, ja)
+    a[(jcn - 1 < 8) & (irn - 1 == n_x)] = 0.0
+    owner, system = _system(A, irn, jcn, n_x, glob)
+    status, _ = system.factorize(a.copy(), irn, jcn)
     assert status == _SINGULAR
 
 
 def test_one_state_is_factorised_whole():
-    A, ia, ja, a, n_x, glob = _kkt(seed=9, states=1)
-    owner, system = _system(A, ia, ja, n_x, glob)
+    A, irn, jcn, a, n_x, glob = _kkt(seed=9, states=1)
+    owner, system = _system(A, irn, jcn, n_x, glob)
     assert system.mode == "general"
-    status, negative = system.factorize(a, ia, ja)
+    status, negative = system.factorize(a.copy(), irn, jcn)
     assert status == _OK and negative == int((np.linalg.eigvalsh(A) < 0).sum())
     b = np.random.default_rng(4).standard_normal(A.shape[0])
     np.testing.assert_allclose(system.solve(b[:, None])[:, 0], np.linalg.solve(A, b), rtol=1e-8, atol=1e-10)
+
+
+def test_repeated_off_diagonal_entries_are_summed_by_the_whole_matrix():
+    A, irn, jcn, a, n_x, glob = _kkt(seed=13)
+    k = int(np.flatnonzero(irn > jcn)[0])  # an off-diagonal entry given twice, its value in two parts
+    irn, jcn = np.append(irn, irn[k]).astype(np.int32), np.append(jcn, jcn[k]).astype(np.int32)
+    a = np.append(a, 0.25 * a[k])
+    a[k] *= 0.75
+    owner, system = _system(A, irn, jcn, n_x, glob)
+    assert system.mode == "general" and "repeated" in owner.counts["unstructured"]
+    status, negative = system.factorize(a.copy(), irn, jcn)
+    assert status == _OK and negative == int((np.linalg.eigvalsh(A) < 0).sum())
+    b = np.random.default_rng(4).standard_normal((A.shape[0], 2))
+    np.testing.assert_allclose(system.solve(b), np.linalg.solve(A, b), rtol=1e-8, atol=1e-10)

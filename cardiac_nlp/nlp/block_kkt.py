@@ -31,10 +31,16 @@ block above :data:`MAX_COUPLING` --
 the whole matrix is factorised by MKL PARDISO (symmetric indefinite, Bunch-Kaufman pivots, matching),
 which reports the inertia itself.
 
-IPOPT loads linear solvers with the pardiso-project interface from a shared library (``linear_solver =
-pardiso``, ``pardisolib``).  :func:`entry_library` compiles a small C library with that interface whose
-functions forward every call (analysis, factorisation, solve, release) to the Python
-:class:`BlockEliminationKKT` registered for the running solve (:meth:`BlockEliminationKKT.active`).
+IPOPT loads the HSL MA27 interface from a shared library (``linear_solver = ma27``, ``hsllib``), and that
+interface takes the KKT matrix as IPOPT assembles it: triplets of the lower triangle, duplicates included
+(the Hessian's diagonal and the barrier diagonal are separate entries), which this solver sums itself.  The
+CSR interfaces (pardiso) make IPOPT convert every matrix first: a CSR copy of the values and of the
+structure, a triplet-to-CSR map, and a triplet copy of the values at every fill (shear cube N = 3, 5.6 M
+entries: about 90 MB of the peak).  :func:`entry_library` compiles a small C library with MA27's entry
+points (``ma27id``, ``ma27ad``, ``ma27bd``, ``ma27cd``), which forward the analysis, factorisation and solve to
+the Python :class:`BlockEliminationKKT` registered for the running solve (:meth:`BlockEliminationKKT.active`).
+MA27 has no release call: a system lives until the end of the solve that analysed it, and the next solve
+of the same NLP takes it over when its structure is the same.
 """
 from __future__ import annotations
 
@@ -59,43 +65,65 @@ log = logging.getLogger(__name__)
 #: largest dense coupling block (controls plus non-square components) factorised by eigendecomposition
 MAX_COUPLING = 2000
 
-#: PARDISO error codes returned to IPOPT
-_OK, _SINGULAR, _FAILED = 0, -4, -1
+#: factorisation status returned to IPOPT's MA27 interface (MA27's IFLAG): success, singular, failure
+_OK, _SINGULAR, _FAILED = 0, -5, -1
 
 _ENTRY_SOURCE = r"""
-/* The pardiso-project entry points IPOPT loads (pardisoinit, pardiso, pardiso_ipopt_newinterface), each
-   call forwarded to one registered callback: (phase, n, a, ia, ja, nrhs, b, iparm, pt) -> error code. */
-typedef int (*kkt_callback)(int, int, const double*, const int*, const int*, int, double*, int*, void**);
+/* The HSL MA27 entry points IPOPT loads from hsllib, each call forwarded to one registered callback:
+   (phase, n, nz, irn, icn, a, rhs, key, negative) -> status.  The system's key lives in IKEEP(1) from the
+   analysis and in IW(1) from the factorisation: arrays IPOPT keeps per linear-solver instance. */
+typedef int (*kkt_callback)(int, int, int, const int*, const int*, double*, double*, int*, int*);
 static kkt_callback callback = 0;
 
 void kkt_set_callback(kkt_callback f) { callback = f; }
 
-void pardiso_ipopt_newinterface(void) {}
-
-void pardisoinit(void* pt, const int* mtype, const int* solver, int* iparm, double* dparm, int* error) {
-  (void) pt; (void) mtype; (void) solver; (void) dparm;
-  for (int i = 0; i < 64; ++i) iparm[i] = 0;
-  *error = callback ? 0 : -10;
+void ma27id(int* icntl, double* cntl) {
+  for (int i = 0; i < 30; ++i) icntl[i] = 0;
+  for (int i = 0; i < 5; ++i) cntl[i] = 0.0;
 }
 
-void pardiso(void** pt, const int* maxfct, const int* mnum, const int* mtype, const int* phase, const int* n,
-             const double* a, const int* ia, const int* ja, const int* perm, const int* nrhs, int* iparm,
-             const int* msglvl, double* b, double* x, int* error, double* dparm) {
-  (void) maxfct; (void) mnum; (void) mtype; (void) perm; (void) msglvl; (void) x; (void) dparm;
-  *error = callback ? callback(*phase, *n, a, ia, ja, *nrhs, b, iparm, pt) : -10;
+void ma27ad(int* n, int* nz, const int* irn, const int* icn, int* iw, int* liw, int* ikeep, int* iw1,
+            int* nsteps, int* iflag, int* icntl, double* cntl, int* info, double* ops) {
+  (void) iw; (void) liw; (void) iw1; (void) iflag; (void) icntl; (void) cntl;
+  int key = 0;
+  for (int i = 0; i < 20; ++i) info[i] = 0;
+  info[0] = callback ? callback(11, *n, *nz, irn, icn, 0, 0, &key, 0) : -1;
+  ikeep[0] = key;
+  info[4] = 1;  /* workspace MA27 would need: none, the values array is all IPOPT keeps */
+  info[5] = 1;
+  *nsteps = 1;
+  *ops = 0.0;
+}
+
+void ma27bd(int* n, int* nz, const int* irn, const int* icn, double* a, int* la, int* iw, int* liw,
+            int* ikeep, int* nsteps, int* maxfrt, int* iw1, int* icntl, double* cntl, int* info) {
+  (void) la; (void) liw; (void) nsteps; (void) iw1; (void) icntl; (void) cntl;
+  int key = ikeep[0], negative = 0;
+  for (int i = 0; i < 20; ++i) info[i] = 0;
+  info[0] = callback ? callback(22, *n, *nz, irn, icn, a, 0, &key, &negative) : -1;
+  info[14] = negative;
+  iw[0] = key;
+  *maxfrt = 1;
+}
+
+void ma27cd(int* n, double* a, int* la, int* iw, int* liw, double* w, int* maxfrt, double* rhs, int* iw1,
+            int* nsteps, int* icntl, int* info) {
+  (void) la; (void) liw; (void) w; (void) maxfrt; (void) iw1; (void) nsteps; (void) icntl;
+  int key = iw[0];
+  info[0] = callback ? callback(33, *n, 0, 0, 0, a, rhs, &key, 0) : -1;
 }
 """
 
-_CALLBACK = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_int, ctypes.c_int, ctypes.POINTER(ctypes.c_double),
-                             ctypes.POINTER(ctypes.c_int), ctypes.POINTER(ctypes.c_int), ctypes.c_int,
-                             ctypes.POINTER(ctypes.c_double), ctypes.POINTER(ctypes.c_int),
-                             ctypes.POINTER(ctypes.c_void_p))
+_P = ctypes.POINTER
+_CALLBACK = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_int, ctypes.c_int, ctypes.c_int, _P(ctypes.c_int),
+                             _P(ctypes.c_int), _P(ctypes.c_double), _P(ctypes.c_double), _P(ctypes.c_int),
+                             _P(ctypes.c_int))
 _entry: tuple[Path, ctypes.CDLL] | None = None
 _lock = threading.Lock()
 
 
 def entry_library() -> Path:
-    """The compiled pardiso-interface library (IPOPT's ``pardisolib``), built once into the kernel cache."""
+    """The compiled MA27-interface library (IPOPT's ``hsllib``), built once into the kernel cache."""
     global _entry
     if _entry is None:
         from ..runtime.native_build import shared_library
@@ -373,33 +401,70 @@ class _StateBlock:
 
 
 class _System:
-    """One sparsity pattern of IPOPT's augmented system (one IPOPT linear-solver instance)."""
+    """One sparsity pattern of IPOPT's augmented system (one IPOPT linear-solver instance), given as IPOPT's
+    triplets: ``irn``, ``jcn`` (1-based, lower triangle, duplicates allowed)."""
 
-    def __init__(self, owner: "BlockEliminationKKT", n: int, ia: np.ndarray, ja: np.ndarray):
+    def __init__(self, owner: "BlockEliminationKKT", n: int, irn: np.ndarray, jcn: np.ndarray):
         self.n = n
-        self.nnz = len(ja)
-        self.signature = self.signature_of(n, ia, ja)
-        self._csr(ia, ja)
+        self.nnz = len(irn)
+        self.signature = self.signature_of(n, irn, jcn)
         self.general: MKLPardiso | None = None
         self.mode = "blocks"
         self.counts = owner.counts
+        rows, cols, pos = self._entries(irn, jcn)
         try:
-            self._analyse(owner)
-            self.indptr = self.indices = None  # the blocks hold what they need; the general handle copies again
+            self._analyse(owner, rows, cols, pos)
         except _Unstructured as why:
             self.mode = "general"
             self.why = str(why)
+            del rows, cols, pos
+            self._general_pattern(*self._entries(irn, jcn, diagonal_only=False))
         owner.counts.update(self.structure)
 
-    def _csr(self, ia: np.ndarray, ja: np.ndarray) -> None:
-        """0-based int32 copies of IPOPT's CSR arrays (the upper triangle, 1-based)."""
-        self.indptr = (ia - 1).astype(np.int32)
-        self.indices = (ja - 1).astype(np.int32)
+    def _entries(self, irn: np.ndarray, jcn: np.ndarray, diagonal_only: bool = True):
+        """(rows, columns, positions) of the upper triangle's distinct entries, by position; duplicates are
+        summed into the first entry of their place before every factorisation (``fold``).
+
+        IPOPT repeats the diagonal (the Hessian's entry, then the barrier and regularisation terms); with
+        ``diagonal_only`` only diagonal entries are grouped, and the analysis checks that the off-diagonal
+        ones are distinct (:class:`_Unstructured` otherwise, for the whole-matrix path, which groups all)."""
+        rows = (jcn - 1).astype(np.int32)  # the transposed lower triangle: row <= column
+        cols = (irn - 1).astype(np.int32)
+        if diagonal_only:
+            candidates = np.flatnonzero(rows == cols)
+            key = rows[candidates].astype(np.int64)
+        else:
+            candidates = np.arange(len(rows))
+            key = rows.astype(np.int64) * self.n + cols
+        by_key = np.argsort(key, kind="stable")
+        order, key = candidates[by_key], key[by_key]
+        del by_key
+        first = np.empty(len(order), bool)
+        first[:1] = True
+        np.not_equal(key[1:], key[:-1], out=first[1:])
+        del key
+        group = np.cumsum(first) - 1
+        primary = order[first]
+        extra = order[~first]
+        self.fold = (primary[group[~first]].astype(np.int32), extra.astype(np.int32)) if len(extra) else None
+        del group, order, primary
+        keep = np.ones(len(rows), bool)
+        keep[extra] = False
+        pos = np.flatnonzero(keep).astype(np.int32)
+        return rows[pos], cols[pos], pos
 
     @staticmethod
-    def signature_of(n: int, ia: np.ndarray, ja: np.ndarray) -> tuple:
-        """The sparsity pattern's identity (size, entries and a digest of IPOPT's CSR arrays)."""
-        return n, len(ja), _digest(ia, ja)
+    def signature_of(n: int, irn: np.ndarray, jcn: np.ndarray) -> tuple:
+        """The sparsity pattern's identity (size, entries and a digest of IPOPT's triplets)."""
+        return n, len(irn), _digest(irn, jcn)
+
+    def _general_pattern(self, rows, cols, pos) -> None:
+        """The upper CSR pattern of the whole matrix and the triplet position of each entry (whole-matrix
+        factorisation)."""
+        order = np.lexsort((cols, rows))
+        self.general_pos = pos[order]
+        self.indptr = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=self.n))]).astype(np.int32)
+        self.indices = cols[order]
 
     @property
     def structure(self) -> dict:
@@ -409,13 +474,13 @@ class _System:
         return {"unstructured": self.why}
 
     # ------------------------------------------------------------------------------------------ analysis
-    def _analyse(self, owner: "BlockEliminationKKT") -> None:
+    def _analyse(self, owner: "BlockEliminationKKT", rows, cols, positions) -> None:
+        """The state blocks and the coupling block from the upper-triangle entries (``rows``, ``cols``) at
+        ``positions`` of IPOPT's values."""
         # int32 positions and few full-length temporaries: the matrix has millions of entries
         n, n_x = self.n, owner.n_variables
         if n != n_x + owner.n_constraints:
             raise _Unstructured(f"augmented system of size {n}, expected {n_x} + {owner.n_constraints}")
-        rows = np.repeat(np.arange(n, dtype=np.int32), np.diff(self.indptr))
-        cols = self.indices
         is_var = np.arange(n) < n_x
         is_global = np.zeros(n, bool)
         is_global[owner.global_variables] = True
@@ -452,11 +517,10 @@ class _System:
         var_nodes, con_nodes = groups[0::2], groups[1::2]
 
         kind = is_global[rows].astype(np.int8) * 2 + is_global[cols]  # 0: in a block, 1/2: one end global, 3: D
-        del rows
 
         def entries(mask):
-            pos = np.flatnonzero(mask).astype(np.int32)
-            return pos, np.repeat(np.arange(n, dtype=np.int32), np.diff(self.indptr))[pos], cols[pos]
+            at = np.flatnonzero(mask)
+            return positions[at], rows[at], cols[at]
 
         def by_block(b_of, *arrays):
             srt = np.argsort(b_of, kind="stable")
@@ -483,6 +547,7 @@ class _System:
         Mcr, Mcg, Mcp = by_block(block[oc], loc[oc], gidx[gnode[~to_var]], pos[~to_var])
         pos, r, c = entries(kind == 3)  # both global: the dense block D
         self.D_rows, self.D_cols, self.D_pos = gidx[r], gidx[c], pos
+        _check_distinct(self.D_rows.astype(np.int64) * g + self.D_cols)
         del kind
         self.blocks = []
         patterns: dict = {}  # Jacobian pattern -> its analysis, shared by the blocks
@@ -493,14 +558,22 @@ class _System:
             H = _csr_positions(Hr[b], Hc[b], Hp[b], size)
             if np.any(H[1] < np.repeat(np.arange(size), np.diff(H[0]))):
                 raise _Unstructured("a state's Hessian entries are not in the upper triangle")
-            self.blocks.append(_StateBlock(var_nodes[b], con_nodes[b], J, H, (Mvr[b] * g + Mvg[b], Mvp[b]),
-                                           (Mcr[b] * g + Mcg[b], Mcp[b]), g, patterns, shared))
+            Hm, Jm = (Mvr[b] * g + Mvg[b], Mvp[b]), (Mcr[b] * g + Mcg[b], Mcp[b])
+            _check_distinct(Hm[0])
+            _check_distinct(Jm[0])
+            self.blocks.append(_StateBlock(var_nodes[b], con_nodes[b], J, H, Hm, Jm, g, patterns, shared))
             Jr[b] = Jc[b] = Jp[b] = Hr[b] = Hc[b] = Hp[b] = None
         self.n_negative_blocks = int(sum(len(c) for c in con_nodes))
 
     # ------------------------------------------------------------------------------------- factorisation
-    def factorize(self, a: np.ndarray, ia: np.ndarray, ja: np.ndarray) -> tuple[int, int]:
-        """(error code, negative eigenvalues) of the matrix with values ``a`` (IPOPT's CSR ``ia``, ``ja``)."""
+    def factorize(self, a: np.ndarray, irn: np.ndarray, jcn: np.ndarray) -> tuple[int, int]:
+        """(status, negative eigenvalues) of the matrix with IPOPT's triplet values ``a`` (structure ``irn``,
+        ``jcn``), whose duplicate entries are summed into the first of their place here (the array is the
+        linear solver's own)."""
+        if self.fold is not None:
+            primary, extra = self.fold
+            np.add.at(a, primary, a[extra])
+            a[extra] = 0.0
         if self.mode == "blocks" and not np.any(a[self.cc_pos]):
             self.counts["block_factorizations"] += 1
             g = len(self.global_nodes)
@@ -523,11 +596,12 @@ class _System:
             return _OK, self.n_negative_blocks + int((w < 0).sum())
         self.counts["general_factorizations"] += 1
         if self.general is None:
-            if self.indices is None:
-                self._csr(ia, ja)
+            if self.mode == "blocks":  # a regularised constraint block: the whole matrix from here on
+                self._general_pattern(*self._entries(irn, jcn, diagonal_only=False))
             # symmetric indefinite: Bunch-Kaufman pivots with scaling and weighted matching (saddle points)
-            self.general = MKLPardiso(self.indptr, self.indices, -2, a, settings={10: 1, 12: 1, 20: 1})
-        self.general.factorize(a)
+            self.general = MKLPardiso(self.indptr, self.indices, -2, a[self.general_pos],
+                                      settings={10: 1, 12: 1, 20: 1})
+        self.general.factorize(a[self.general_pos])
         self.use_general = True
         if self.general.iparm[13] > 0:
             return _SINGULAR, 0
@@ -595,10 +669,18 @@ def _scatter_dense(a: np.ndarray, flat: np.ndarray, pos: np.ndarray, shape: tupl
     return out.reshape(shape)
 
 
+def _check_distinct(flat: np.ndarray) -> None:
+    """:class:`_Unstructured` if a dense block's entries repeat a place (their values would be summed)."""
+    if len(np.unique(flat)) != len(flat):
+        raise _Unstructured("repeated off-diagonal entries")
+
+
 def _csr_positions(r, c, pos, size) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(indptr, indices, positions in a) of the CSR matrix with entries a[pos] at (r, c)."""
     A = sp.csr_matrix((pos.astype(np.float64) + 1.0, (r, c)), shape=(size, size))
     A.sum_duplicates()
+    if A.nnz != len(pos):
+        raise _Unstructured("repeated off-diagonal entries")
     return A.indptr.astype(np.int32), A.indices.astype(np.int32), (A.data - 1.0).astype(np.int32)
 
 
@@ -614,17 +696,20 @@ class BlockEliminationKKT:
         self.n_variables = int(n_variables)
         self.n_constraints = int(n_constraints)
         self.global_variables = np.asarray(global_variables, dtype=np.int64)
-        self.systems: dict[int, _System] = {}
-        self.released: _System | None = None  # the analysis of the last solve, for the next one
+        self.systems: dict[int, _System] = {}  # key (IKEEP(1)) -> system; those of the last solve kept
+        self._claimed: set[int] = set()  # the systems the running solve analysed or took over
+        self._next_key = 1
         self.counts: dict = {}
         self._reset_counts()
         self.error: BaseException | None = None
         self._callback = _CALLBACK(self._dispatch)
 
     def ipopt_options(self) -> dict[str, str | int]:
-        """IPOPT's options for this solver: the library, and no forced iterative-refinement solve (the block
+        """IPOPT's options for this solver: the library as IPOPT's MA27, no scaling of the linear system (the
+        default would load MC19 from the same library) and no forced iterative-refinement solve (the block
         solves are direct; IPOPT still refines when a residual asks for it)."""
-        return {"linear_solver": "pardiso", "pardisolib": str(entry_library()), "min_refinement_steps": 0}
+        return {"linear_solver": "ma27", "hsllib": str(entry_library()), "linear_system_scaling": "none",
+                "min_refinement_steps": 0}
 
     def _reset_counts(self) -> None:
         self.counts.clear()  # in place: the systems hold this dictionary
@@ -632,76 +717,70 @@ class BlockEliminationKKT:
 
     @contextmanager
     def active(self):
-        """Route the pardiso-interface calls to this solver while IPOPT runs (one solve at a time; the counts
+        """Route the MA27-interface calls to this solver while IPOPT runs (one solve at a time; the counts
         are this solve's).  A later solve of the same NLP reuses the analysis and the factor handles."""
         entry_library()
         self._reset_counts()
+        self._claimed = set()
         with _lock:
             _entry[1].kkt_set_callback(self._callback)
             try:
                 yield self
             finally:
                 _entry[1].kkt_set_callback(_CALLBACK())
+                # MA27 has no release: this solve's systems stay for the next solve, the others go
+                self.systems = {k: v for k, v in self.systems.items() if k in self._claimed}
         if self.error is not None:
             error, self.error = self.error, None
             raise SolverError(f"block-elimination KKT solver failed: {error}") from error
 
-    def _dispatch(self, phase, n, a, ia, ja, nrhs, b, iparm, pt) -> int:
+    def _dispatch(self, phase, n, nz, irn, jcn, a, rhs, key, negative) -> int:
         started = time.perf_counter()
         try:
-            return self._phase(phase, n, a, ia, ja, nrhs, b, iparm, pt)
+            return self._phase(phase, n, nz, irn, jcn, a, rhs, key, negative)
         except Exception as exc:  # reported after IPOPT returns; IPOPT sees a failed linear solve
             self.error = exc
+            if phase == 33:  # MA27's solve has no status: a solution IPOPT cannot use
+                np.ctypeslib.as_array(rhs, shape=(n,))[:] = np.nan
             return _FAILED
         finally:
-            kind = {11: "analysis_s", 33: "solve_s"}.get(phase, "factorization_s")
-            self.counts[kind] = self.counts.get(kind, 0.0) + time.perf_counter() - started
+            what = {11: "analysis_s", 33: "solve_s"}.get(phase, "factorization_s")
+            self.counts[what] = self.counts.get(what, 0.0) + time.perf_counter() - started
 
-    def _phase(self, phase, n, a, ia, ja, nrhs, b, iparm, pt) -> int:
-        key = pt[0] or 0
-        if phase == -1 or phase == 0:
-            released = self.systems.pop(key, None)
-            if released is not None:
-                self.released = released
-            return _OK
-        iav = np.ctypeslib.as_array(ia, shape=(n + 1,))
-        jav = np.ctypeslib.as_array(ja, shape=(int(iav[-1]) - 1,))
-        if phase in (11, 12, 13):
-            if key == 0:
-                key = len(self.systems) + 1
-                while key in self.systems:
-                    key += 1
-                pt[0] = key
-            released, self.released = self.released, None
-            if released is not None and released.signature == _System.signature_of(n, iav, jav):
-                self.systems[key] = released
-                self.counts["reused_analyses"] += 1
-                self.counts.update(released.structure)
+    def _phase(self, phase, n, nz, irn, jcn, a, rhs, key, negative) -> int:
+        if phase == 11:
+            irn_v = np.ctypeslib.as_array(irn, shape=(nz,))
+            jcn_v = np.ctypeslib.as_array(jcn, shape=(nz,))
+            signature = _System.signature_of(n, irn_v, jcn_v)
+            for k, system in self.systems.items():
+                if k not in self._claimed and system.signature == signature:
+                    self.counts["reused_analyses"] += 1
+                    self.counts.update(system.structure)
+                    break
             else:
-                del released  # its factors go before the new analysis allocates
-                self.systems[key] = _System(self, n, iav, jav)
+                # an earlier solve's systems go before the new analysis allocates
+                self.systems = {k: v for k, v in self.systems.items() if k in self._claimed}
                 _release_free_memory()
-        system = self.systems[key]
-        if phase in (11, 12, 13, 22, 23):
-            if phase == 11:
-                return _OK
-            values = np.ctypeslib.as_array(a, shape=(system.nnz,))
-            status, negative = system.factorize(values, iav, jav)
-            iparm[13] = 0  # no perturbed pivots
-            iparm[6] = 0
-            if status != _OK:
-                return status
-            iparm[22] = negative
-            iparm[21] = n - negative
-            if phase in (13, 23):
-                return self._phase(33, n, a, ia, ja, nrhs, b, iparm, pt)
+                k = self._next_key
+                self._next_key += 1
+                self.systems[k] = _System(self, n, irn_v, jcn_v)
+                _release_free_memory()
+            self._claimed.add(k)
+            key[0] = k
             return _OK
+        system = self.systems[key[0]]
+        if phase == 22:
+            values = np.ctypeslib.as_array(a, shape=(system.nnz,))
+            status, negatives = system.factorize(values, np.ctypeslib.as_array(irn, shape=(nz,)),
+                                                 np.ctypeslib.as_array(jcn, shape=(nz,)))
+            negative[0] = negatives
+            return status
         if phase == 33:
             self.counts["solves"] += 1
-            rhs = np.ctypeslib.as_array(b, shape=(nrhs, n))
-            rhs[:] = system.solve(rhs.T.copy()).T
+            b = np.ctypeslib.as_array(rhs, shape=(n,))
+            b[:] = system.solve(b[:, None].copy())[:, 0]
             return _OK
-        raise SolverError(f"unsupported pardiso phase {phase}")
+        raise SolverError(f"unsupported MA27 phase {phase}")
 
 
 __all__ = ["BlockEliminationKKT", "block_kkt_available", "entry_library", "MAX_COUPLING"]
