@@ -208,6 +208,13 @@ def test_greybox_bridge_derivatives_match_finite_differences():
     Hobj = sp.coo_matrix((bridge.objective_hessian(x, 2.0), (orow, ocol)), shape=(bridge.n, bridge.n)).toarray()
     Hgn = sp.coo_matrix((bridge.hessian(x, lam, 2.0, curvature=False), (hr, hc)), shape=(bridge.n, bridge.n))
     assert np.allclose(Hgn.toarray(), Hobj, rtol=1e-12, atol=0.0) and np.abs(Hobj).max() > 0
+    # written into a solver's buffer (its old contents overwritten): the same values, the buffer returned
+    for evaluate in (lambda out: bridge.jacobian(x, out=out), lambda out: bridge.hessian(x, lam, 2.0, out=out),
+                     lambda out: bridge.objective_hessian(x, 2.0, out=out)):
+        expected = evaluate(None)
+        buffer = np.full(expected.size, np.nan)
+        assert evaluate(buffer) is buffer
+        np.testing.assert_array_equal(buffer, expected)
 
 
 def test_homogeneous_full_space_has_only_parameters_and_matches_the_reduced_optimum():

@@ -423,9 +423,10 @@ class StateBatch:
         """Jacobian values in :meth:`jacobian_structure` order."""
         return np.concatenate([self.equality_jacobian(W, M), self.functional_jacobian(W, M)])
 
-    def equality_jacobian(self, W, M) -> np.ndarray:
-        """The values of the free rows' entries: the first :attr:`n_eq_entries` of :meth:`jacobian`."""
-        return self._jacobian(W, M)
+    def equality_jacobian(self, W, M, out: np.ndarray | None = None) -> np.ndarray:
+        """The values of the free rows' entries: the first :attr:`n_eq_entries` of :meth:`jacobian` (written
+        into ``out`` if given)."""
+        return self._jacobian(W, M, out)
 
     def functional_jacobian(self, W, M) -> np.ndarray:
         """The values of the functionals' entries: the rest of :meth:`jacobian` (cached for the last point)."""
@@ -434,13 +435,15 @@ class StateBatch:
             self._jacobian(W, M)
         return c["J_fun"]
 
-    def _jacobian(self, W, M) -> np.ndarray:
-        """The free rows' Jacobian values, computed group of states by group (``_state_groups``); the
-        functionals' values go to the cache."""
+    def _jacobian(self, W, M, out: np.ndarray | None = None) -> np.ndarray:
+        """The free rows' Jacobian values (into ``out`` if given), computed group of states by group
+        (``_state_groups``); the functionals' values go to the cache."""
         c = self._evaluate(W, M, "points")
         kern = self.problem.kernels
         per = self._jac_asm.nnz
-        eq = np.empty(self.n_eq_entries)
+        eq = np.empty(self.n_eq_entries) if out is None else out
+        if eq.shape != (self.n_eq_entries,):
+            raise ValueError(f"{eq.shape} buffer for {self.n_eq_entries} Jacobian entries")
         nc = self.nc
         u = c["W"][:, :self.n_u].reshape(self.K, -1, 3)
         X = self.problem.space.p2.node_coords

@@ -225,7 +225,10 @@ class EquilibriumGreyBox(ExternalGreyBoxModel):
     distinct control variables.  Equality rows: the free rows of every state.  Outputs: the builder's
     reactions and volumes in registration order.  The Hessian of the Lagrangian of all rows comes from one
     evaluation (:meth:`evaluate_hessian_lagrangian`); the split Pyomo methods are provided as well.
+    ``jacobian_equality_values`` writes into the solver's buffer (``fills_buffers``).
     """
+
+    fills_buffers = True
 
     def __init__(self, builder: StateBuilder):
         self.builder = builder
@@ -338,10 +341,11 @@ class EquilibriumGreyBox(ExternalGreyBoxModel):
             out[i] = o.volume.value(W[o.state])
         return out
 
-    def jacobian_equality_values(self):
-        """The values of :meth:`evaluate_jacobian_equality_constraints` in the declared order."""
+    def jacobian_equality_values(self, out: np.ndarray | None = None):
+        """The values of :meth:`evaluate_jacobian_equality_constraints` in the declared order (written into
+        ``out`` if given: ``fills_buffers``)."""
         self.stats["jacobians"] += 1
-        return self.batch.equality_jacobian(*self._states())
+        return self.batch.equality_jacobian(*self._states(), out=out)
 
     def jacobian_output_values(self):
         """The values of :meth:`evaluate_jacobian_outputs` in the declared order."""

@@ -4,8 +4,9 @@ The full-space NLPs hand IPOPT Jacobians and Hessians of millions of nonzeros at
 ``cyipopt.Problem`` copies each returned array into IPOPT's buffer one element at a time through Python
 indexing (about 0.4 us per entry): on the shear cube at N = 3 (3.56 M Jacobian and 1.97 M Hessian entries)
 that copy was a quarter of the whole solve.  Here the callbacks view IPOPT's buffers as NumPy arrays and
-fill them with one vectorised copy; everything else -- the library (the ``libipopt`` that cyipopt-wheels
-ships, with MUMPS), the options, the ``problem_obj`` protocol of ``cyipopt.Problem`` (``objective``,
+fill them with one vectorised copy, or, for a problem object with ``fills_buffers``, let its ``jacobian``
+and ``hessian`` write into them (``out``: no full-size temporary of millions of entries).  Everything else
+-- the library (the ``libipopt`` that cyipopt-wheels ships, with MUMPS), the options, the ``problem_obj`` protocol of ``cyipopt.Problem`` (``objective``,
 ``gradient``, ``constraints``, ``jacobian``, ``jacobianstructure``, ``hessian``, ``hessianstructure``,
 ``intermediate``) and the ``solve`` result -- is the same, so a callback object works with either.
 
@@ -151,6 +152,8 @@ class IpoptCProblem:
         # structures are checked here and fetched again when IPOPT asks for them: not held during the solve
         # (the ones fetched here wait for IPOPT's first request, which takes them)
         self._has_hessian = hasattr(problem_obj, "hessian") and hasattr(problem_obj, "hessianstructure")
+        # ``jacobian(x, out)`` and ``hessian(x, lagrange, obj_factor, out)`` fill IPOPT's buffer ``out``
+        self._fills = bool(getattr(problem_obj, "fills_buffers", False))
         self._pending = {"jacobian": self._structure("jacobian")}
         if self._has_hessian:
             self._pending["hessian"] = self._structure("hessian")
@@ -226,7 +229,8 @@ class IpoptCProblem:
         return self._guard(run)
 
     def _sparse(self, nele, rows, cols, values, evaluate, what: str) -> bool:
-        """Fill IPOPT's structure (``values`` NULL) or values buffer of a sparse callback."""
+        """Fill IPOPT's structure (``values`` NULL) or values buffer of a sparse callback; a problem object
+        with ``fills_buffers`` writes the values into IPOPT's buffer itself (``out``)."""
         if nele == 0:
             return True
         if not values:
@@ -236,20 +240,26 @@ class IpoptCProblem:
             np.ctypeslib.as_array(rows, shape=(nele,))[:] = r
             np.ctypeslib.as_array(cols, shape=(nele,))[:] = c
             return True
-        vals = np.asarray(evaluate(), float).ravel()
+        buffer = np.ctypeslib.as_array(values, shape=(nele,))
+        vals = evaluate(buffer) if self._fills else evaluate()
+        if vals is buffer:
+            return True
+        vals = np.asarray(vals, float).ravel()
         if vals.size != nele:
             raise SolverError(f"{what} returned {vals.size} values for {nele} structural nonzeros")
-        np.ctypeslib.as_array(values, shape=(nele,))[:] = vals
+        buffer[:] = vals
         return True
 
     def _eval_jac_g(self, n, x, new_x, m, nele, rows, cols, values, _):
-        return self._guard(lambda: self._sparse(nele, rows, cols, values,
-                                                lambda: self.obj.jacobian(self._x(n, x)), "jacobian"))
+        def evaluate(*out):
+            return self.obj.jacobian(self._x(n, x), *out)
+
+        return self._guard(lambda: self._sparse(nele, rows, cols, values, evaluate, "jacobian"))
 
     def _eval_h(self, n, x, new_x, obj_factor, m, lam, new_lam, nele, rows, cols, values, _):
-        def evaluate():
+        def evaluate(*out):
             mult = np.ctypeslib.as_array(lam, shape=(m,)).copy() if m else np.zeros(0)
-            return self.obj.hessian(self._x(n, x), mult, float(obj_factor))
+            return self.obj.hessian(self._x(n, x), mult, float(obj_factor), *out)
 
         if not self._has_hessian:
             return False

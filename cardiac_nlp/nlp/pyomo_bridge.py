@@ -29,7 +29,7 @@ from cardiac_nlp.errors import InputError
 from cardiac_nlp.fem.assembly import compact_index
 from cardiac_nlp.nlp.pyomo_greybox import GreyBoxRows, greybox_block_type
 from cardiac_nlp.nlp.pyomo_templates import (CompiledRows, TemplateCollector, VariableIndex,
-                                              scatter_add)
+                                              scatter_into)
 
 
 class PyomoNLP:
@@ -163,33 +163,44 @@ class PyomoNLP:
         return (np.concatenate([self._constraint_rows.jacobian_rows, rows]),
                 np.concatenate([self._constraint_rows.jacobian_cols, cols]))
 
-    def jacobian(self, x: np.ndarray) -> np.ndarray:
-        """Jacobian non-zeros of g at x, in :meth:`jacobian_structure` order."""
-        if not self.greybox.n_rows:
-            return self._constraint_rows.jacobian_values(x)
-        return np.concatenate([self._constraint_rows.jacobian_values(x), self.greybox.jacobian_values(x)])
+    def jacobian(self, x: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """Jacobian non-zeros of g at x, in :meth:`jacobian_structure` order (into ``out`` if given: the
+        solver's buffer, without a full-size temporary)."""
+        algebraic = self._constraint_rows.jacobian_values(x)
+        if out is None:
+            out = np.empty(algebraic.size + (self.greybox.nnz_jacobian if self.greybox.n_rows else 0))
+        out[:algebraic.size] = algebraic
+        if self.greybox.n_rows:
+            self.greybox.jacobian_values(x, out=out[algebraic.size:])
+        return out
 
     def hessian_structure(self) -> tuple[np.ndarray, np.ndarray]:
         """(rows, cols), rows >= cols, of the lower triangle of the Lagrangian Hessian."""
         rows, cols, _, _ = self._hessian_structure_maps()
         return rows, cols
 
-    def hessian(self, x: np.ndarray, lam: np.ndarray, obj_factor: float, curvature: bool = True) -> np.ndarray:
+    def hessian(self, x: np.ndarray, lam: np.ndarray, obj_factor: float, curvature: bool = True,
+                out: np.ndarray | None = None) -> np.ndarray:
         """Lower-triangular non-zeros of ``obj_factor * Hess(s f) + sum_i lam_i Hess(g_i)`` (without the
-        constraints' term if not ``curvature``: the Gauss-Newton Lagrangian Hessian of a least-squares f)."""
+        constraints' term if not ``curvature``: the Gauss-Newton Lagrangian Hessian of a least-squares f),
+        accumulated into ``out`` if given (the solver's buffer)."""
         rows, _, objective_map, constraint_map = self._hessian_structure_maps()
         nnz = rows.size
         lam = np.asarray(lam, dtype=float)
         m_alg = self._n_algebraic
-        result = np.zeros(nnz)
+        if out is None:
+            out = np.zeros(nnz)
+        else:
+            out[:] = 0.0
         if curvature:
-            result += scatter_add(constraint_map, self._constraint_rows.hessian_entries(x, lam[:m_alg]), nnz)
+            scatter_into(out, constraint_map, self._constraint_rows.hessian_entries(x, lam[:m_alg]))
         if obj_factor != 0.0 and objective_map.size:
             weight = np.array([obj_factor * self.objective_sign])
-            result += scatter_add(objective_map, self._objective_rows.hessian_entries(x, weight), nnz)
+            scatter_into(out, objective_map, self._objective_rows.hessian_entries(x, weight))
         if curvature and self.greybox.n_rows:
-            result += scatter_add(self._greybox_hessian_map, self.greybox.hessian_values(x, lam[m_alg:]), nnz)
-        return result
+            for at, values in self.greybox.hessian_parts(x, lam[m_alg:]):
+                scatter_into(out, self._greybox_hessian_map[at:at + len(values)], values)
+        return out
 
     def objective_hessian_structure(self) -> tuple[np.ndarray, np.ndarray]:
         """(rows, cols), rows >= cols, of the lower triangle of the objective's Hessian alone."""
@@ -201,15 +212,20 @@ class PyomoNLP:
         rows, cols, _ = self._objective_hessian_maps
         return rows, cols
 
-    def objective_hessian(self, x: np.ndarray, obj_factor: float) -> np.ndarray:
+    def objective_hessian(self, x: np.ndarray, obj_factor: float, out: np.ndarray | None = None) -> np.ndarray:
         """Lower-triangular non-zeros of ``obj_factor * Hess(s f)`` (the constraints' curvature left out:
-        a Gauss-Newton Lagrangian Hessian when f is a least-squares misfit of constrained quantities)."""
+        a Gauss-Newton Lagrangian Hessian when f is a least-squares misfit of constrained quantities), into
+        ``out`` if given."""
         rows, _ = self.objective_hessian_structure()
         position = self._objective_hessian_maps[2]
-        if not position.size:
-            return np.zeros(rows.size)
-        weight = np.array([obj_factor * self.objective_sign])
-        return scatter_add(position, self._objective_rows.hessian_entries(x, weight), rows.size)
+        if out is None:
+            out = np.zeros(rows.size)
+        else:
+            out[:] = 0.0
+        if position.size:
+            weight = np.array([obj_factor * self.objective_sign])
+            scatter_into(out, position, self._objective_rows.hessian_entries(x, weight))
+        return out
 
     # -- model <-> arrays --------------------------------------------------------------------------
     def refresh(self) -> None:

@@ -72,6 +72,7 @@ class _FixedStructure:
         self._ncols = ncols
         self._sorted = self._keys = None
         self.keep: np.ndarray | None = None  # entries whose columns are not fixed inputs (None: all)
+        self.nnz = 0  # entries kept (set with ``keep``)
 
     @classmethod
     def of(cls, matrix: sp.coo_matrix) -> "_FixedStructure":
@@ -181,11 +182,13 @@ class GreyBoxRows:
                                                          (b.n_eq, n_in))))
                 col = np.asarray(declared[0][1]) if declared else b.jac_eq.coordinates()[1]
                 b.jac_eq.keep = _kept(keep_col[col])
+                b.jac_eq.nnz = col.size if b.jac_eq.keep is None else b.jac_eq.keep.size
             if b.n_out:
                 b.jac_out = (_declared(lambda m=b.model: m.jacobian_structure()[1], (b.n_out, n_in)) if declared
                              else _FixedStructure.of(_coo(b.model.evaluate_jacobian_outputs(), (b.n_out, n_in))))
                 col = np.asarray(declared[1][1]) if declared else b.jac_out.coordinates()[1]
                 b.jac_out.keep = _kept(keep_col[col])
+                b.jac_out.nnz = col.size if b.jac_out.keep is None else b.jac_out.keep.size
             del declared
             b.hess = []
             if hasattr(b.model, "hessian_structure") and hasattr(b.model, "evaluate_hessian_lagrangian"):
@@ -198,6 +201,8 @@ class GreyBoxRows:
                 row, col = st.coordinates()
                 st.keep = _kept(keep_col[row] & keep_col[col])
                 del row, col
+        self.nnz_jacobian = sum((b.jac_eq.nnz if b.n_eq else 0) + (b.jac_out.nnz + b.n_out if b.n_out else 0)
+                                for b in self.blocks)
 
     def jacobian_structure(self) -> tuple[np.ndarray, np.ndarray]:
         """(rows, cols) of every Jacobian entry (built on each call: the caller hands them to the solver
@@ -276,29 +281,46 @@ class GreyBoxRows:
                 out[r + b.n_eq:r + b.n_eq + b.n_out] = b.model.evaluate_outputs() - x[b.output_cols]
         return out
 
-    def jacobian_values(self, x: np.ndarray) -> np.ndarray:
-        parts = []
+    def jacobian_values(self, x: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """Values in :meth:`jacobian_structure` order, written into ``out`` if given (a model's declared
+        equality values straight into it, where its ``jacobian_equality_values`` takes ``out``)."""
+        if out is None:
+            out = np.empty(self.nnz_jacobian)
+        at = 0
+
+        def put(values):
+            nonlocal at
+            out[at:at + len(values)] = values
+            at += len(values)
+
         for b in self.blocks:
             self._set_inputs(b, x)
             if b.n_eq:
                 if b.declared_jacobian and hasattr(b.model, "jacobian_equality_values"):
-                    values = b.model.jacobian_equality_values()
+                    if b.jac_eq.keep is None and getattr(b.model, "fills_buffers", False):
+                        n = b.jac_eq.nnz
+                        b.model.jacobian_equality_values(out=out[at:at + n])
+                        at += n
+                    else:
+                        put(_take(b.model.jacobian_equality_values(), b.jac_eq.keep))
                 else:
-                    values = b.jac_eq.data(_coo(b.model.evaluate_jacobian_equality_constraints(),
-                                                (b.n_eq, len(b.inputs))))
-                parts.append(_take(values, b.jac_eq.keep))
+                    put(_take(b.jac_eq.data(_coo(b.model.evaluate_jacobian_equality_constraints(),
+                                                 (b.n_eq, len(b.inputs)))), b.jac_eq.keep))
             if b.n_out:
                 if b.declared_jacobian and hasattr(b.model, "jacobian_output_values"):
                     values = b.model.jacobian_output_values()
                 else:
                     values = b.jac_out.data(_coo(b.model.evaluate_jacobian_outputs(), (b.n_out, len(b.inputs))))
-                parts.append(_take(values, b.jac_out.keep))
-                parts.append(-np.ones(b.n_out))
-        return np.concatenate(parts) if parts else np.zeros(0)
+                put(_take(values, b.jac_out.keep))
+                put(-np.ones(b.n_out))
+        if at != len(out):
+            raise ValueError(f"grey-box Jacobian: {at} values for {len(out)} entries")
+        return out
 
-    def hessian_values(self, x: np.ndarray, lam: np.ndarray) -> np.ndarray:
-        """Values in :meth:`hessian_structure` order for the multipliers ``lam`` of the grey-box rows."""
-        parts = []
+    def hessian_parts(self, x: np.ndarray, lam: np.ndarray):
+        """(offset, values): the values in :meth:`hessian_structure` order from ``offset`` on, block by block,
+        for the multipliers ``lam`` of the grey-box rows (no concatenated copy)."""
+        at = 0
         for b in self.blocks:
             self._set_inputs(b, x)
             r = b.row0 - self.row0
@@ -307,11 +329,19 @@ class GreyBoxRows:
             st = b.hess[0][0] if len(b.hess) == 1 else None
             if st is not None and st.declared and hasattr(b.model, "hessian_lagrangian_values"):
                 self._set_multipliers(b, lam_eq, lam_out)
-                parts.append(_take(b.model.hessian_lagrangian_values(), st.keep))
+                values = _take(b.model.hessian_lagrangian_values(), st.keep)
+                yield at, values
+                at += len(values)
                 continue
             for (st, kind), (_, H) in zip(b.hess, self._hessians(b, lam_eq, lam_out)):
                 H = _coo(H, (len(b.inputs), len(b.inputs)))
-                parts.append(_take(st.data(H), st.keep))
+                values = _take(st.data(H), st.keep)
+                yield at, values
+                at += len(values)
+
+    def hessian_values(self, x: np.ndarray, lam: np.ndarray) -> np.ndarray:
+        """Values in :meth:`hessian_structure` order for the multipliers ``lam`` of the grey-box rows."""
+        parts = [values for _, values in self.hessian_parts(x, lam)]
         return np.concatenate(parts) if parts else np.zeros(0)
 
     # -- solution ----------------------------------------------------------------------------------

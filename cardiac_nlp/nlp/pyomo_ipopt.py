@@ -88,8 +88,11 @@ class _IpoptCallbacks:
 
     Arithmetic failures (and :class:`~cardiac_nlp.errors.SolverError`) in the objective or constraint
     callbacks, and non-finite values there, become ``cyipopt.CyIpoptEvaluationError`` so that IPOPT
-    cuts the step instead of aborting.
+    cuts the step instead of aborting.  ``jacobian`` and ``hessian`` take IPOPT's value buffer as ``out``
+    (:class:`~cardiac_nlp.nlp.ipopt_capi.IpoptCProblem` with ``fills_buffers``).
     """
+
+    fills_buffers = True
 
     def __init__(self, nlp: PyomoNLP, record_history: bool):
         self.nlp = nlp
@@ -137,11 +140,11 @@ class _IpoptCallbacks:
         finally:
             self._tally("gradient", started)
 
-    def jacobian(self, x):
+    def jacobian(self, x, out=None):
         started = perf_counter()
         try:
             with np.errstate(all="ignore"):
-                return self.nlp.jacobian(x)
+                return self.nlp.jacobian(x, out=out)
         finally:
             self._tally("jacobian", started)
 
@@ -162,11 +165,11 @@ class _IpoptCallbacks:
 class _ExactHessianCallbacks(_IpoptCallbacks):
     """:class:`_IpoptCallbacks` plus the exact Lagrangian Hessian."""
 
-    def hessian(self, x, lagrange, obj_factor):
+    def hessian(self, x, lagrange, obj_factor, out=None):
         started = perf_counter()
         try:
             with np.errstate(all="ignore"):
-                return self.nlp.hessian(x, lagrange, obj_factor)
+                return self.nlp.hessian(x, lagrange, obj_factor, out=out)
         finally:
             self._tally("hessian", started)
 
@@ -179,11 +182,11 @@ class _GaussNewtonCallbacks(_IpoptCallbacks):
     curvature): for a least-squares objective on constrained quantities its reduced Hessian is the
     Gauss-Newton matrix of the reduced problem."""
 
-    def hessian(self, x, lagrange, obj_factor):
+    def hessian(self, x, lagrange, obj_factor, out=None):
         started = perf_counter()
         try:
             with np.errstate(all="ignore"):
-                return self.nlp.objective_hessian(x, obj_factor)
+                return self.nlp.objective_hessian(x, obj_factor, out=out)
         finally:
             self._tally("hessian", started)
 
@@ -204,11 +207,11 @@ class _HybridHessianCallbacks(_ExactHessianCallbacks):
         self.switched_at: int | None = None
         self._last_objective: float | None = None
 
-    def hessian(self, x, lagrange, obj_factor):
+    def hessian(self, x, lagrange, obj_factor, out=None):
         started = perf_counter()
         try:
             with np.errstate(all="ignore"):
-                return self.nlp.hessian(x, lagrange, obj_factor, curvature=self.switched_at is not None)
+                return self.nlp.hessian(x, lagrange, obj_factor, curvature=self.switched_at is not None, out=out)
         finally:
             self._tally("hessian", started)
 

@@ -40,6 +40,7 @@ from pyomo.core.expr import relational_expr as rx
 from pyomo.core.expr.numvalue import native_numeric_types, value as pyomo_value
 
 from cardiac_nlp.errors import InputError
+from cardiac_nlp.fem import native
 
 #: Token of a numeric leaf (literal, Param, fixed Var, variable-free sub-expression) in a program.
 PARAM = "c"
@@ -88,6 +89,15 @@ def scatter_add(index: np.ndarray, values: np.ndarray, size: int) -> np.ndarray:
     if index.size == 0:
         return np.zeros(size)
     return np.bincount(index, weights=values, minlength=size)
+
+
+def scatter_into(out: np.ndarray, index: np.ndarray, values: np.ndarray) -> None:
+    """``out[index[k]] += values[k]`` in place, without a temporary of ``out``'s size (the compiled loop of
+    :func:`cardiac_nlp.fem.native.scatter_add`, else ``numpy.add.at``)."""
+    if index.size == 0:
+        return
+    if not native.scatter_add(out, index, values):
+        np.add.at(out, index, values)
 
 
 # --------------------------------------------------------------------------------------------------
