@@ -286,11 +286,16 @@ class StateBatch:
                 compact_index(np.minimum(hrows, hcols), self.n_columns))
 
     @staticmethod
-    def _assemble(asm: SparseAssembler, element_matrices: list) -> np.ndarray:
-        """Values of ``asm``'s fixed pattern (CSR order) from element matrices, without building a matrix."""
-        vals = np.concatenate([np.asarray(m, float).reshape(-1) for m in element_matrices])
-        keep = asm.positions >= 0
-        return np.bincount(asm.positions[keep], weights=vals[keep], minlength=asm.nnz)
+    def _assemble(asm: SparseAssembler, element_matrices: list, out: np.ndarray | None = None) -> np.ndarray:
+        """Values of ``asm``'s fixed pattern (CSR order) from element matrices (one per block of ``asm``),
+        without building a matrix; into ``out`` if given."""
+        if out is None:
+            out = np.zeros(asm.nnz)
+        else:
+            out[:] = 0.0
+        for block, matrices in enumerate(element_matrices):
+            asm.add_block(out, block, matrices)
+        return out
 
     @staticmethod
     def _csr_coordinates(asm: SparseAssembler) -> tuple[np.ndarray, np.ndarray]:
@@ -467,8 +472,8 @@ class StateBatch:
                 facet_K.append(f.mass[None] * f.values[group.start:group.stop, None, None, None])
             for i, k in enumerate(group):
                 s = slice(i * nc, (i + 1) * nc)
-                eq[k * per:(k + 1) * per] = self._assemble(self._jac_asm, [Ke[s]] + [fk[i] for fk in facet_K]
-                                                           + [Km[s]])
+                self._assemble(self._jac_asm, [Ke[s]] + [fk[i] for fk in facet_K] + [Km[s]],
+                               out=eq[k * per:(k + 1) * per])
             for o, functional in enumerate(self._functionals):
                 if functional[0] in group:
                     functional_entries[o] = self._functional_entries(functional, group, Ke, Km, facet_K)
