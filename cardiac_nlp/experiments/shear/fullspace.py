@@ -44,8 +44,9 @@ from .problem import ShearFitProblem
 
 
 #: Newton's relative tolerance and the continuation's largest shear step of the full space's forward start
-#: (IPOPT converges the states): at N = 3 (60 states) 281 instead of 409 Newton iterations, 1.8 s instead of 3.3 s
-INITIAL_RTOL = 1e-6
+#: (IPOPT converges the states): at N = 3 (60 states) 242 instead of 409 Newton iterations (281 with rtol
+#: 1e-6), 1.05 s instead of 2.05 s; the fits at N = 1-3 take the same IPOPT iterations from either start
+INITIAL_RTOL = 1e-3
 INITIAL_MAX_SHEAR_INCREMENT = 0.2
 
 
