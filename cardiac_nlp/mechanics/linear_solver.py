@@ -87,8 +87,10 @@ class MKLPardiso:
     factorised with 1x1 diagonal pivots (on the P2-P1 tangents METIS places every pressure dof after the
     displacement dofs it couples to, so its pivot is a nonzero Schur complement; 1.6-1.7x faster than
     Bunch-Kaufman at N = 8 of the shear cube, same residual); a factorisation that had to perturb a pivot is
-    redone with Bunch-Kaufman pivoting, which the handle then keeps.  The MKL library is the one pypardiso
-    finds.
+    redone with Bunch-Kaufman pivoting, which the handle then keeps.  ``factors`` > 1 (PARDISO's ``maxfct``)
+    holds that many numeric factors of matrices with this pattern on the one analysis, addressed by ``slot``
+    in :meth:`factorize` and :meth:`solve` (the fallback to Bunch-Kaufman, which redoes the analysis, is then
+    the caller's: it sets ``settings={20: 1}`` from the start).  The MKL library is the one pypardiso finds.
     """
 
     _lib = None

@@ -19,9 +19,9 @@ eigenvalues of S): S is the reduced Hessian, and its definiteness is what IPOPT'
 The work per factorisation is K sparse factorisations of state size (what a reduced-space Newton step
 factorises) instead of one factorisation of the whole indefinite system, whose fill couples each state's
 two halves; memory is the K state-sized factors.  States with one Jacobian pattern share its analysis
-(:class:`_JacobianPattern`: one PARDISO handle, a factor slot per state); states that lie in the matrix alike (one mode's shear levels) share their index
-arrays, as positions relative to each state's first entry; a later solve of the same NLP reuses the whole
-analysis.
+(:class:`_JacobianPattern`: one PARDISO handle, a numeric factor slot per state); states that lie in the
+matrix alike (one mode's shear levels) share their index arrays, as positions relative to each state's first
+entry; a later solve of the same NLP reuses the whole analysis.
 
 The blocks are found from the matrix: removing the control rows and columns, the connected components of
 the rest are the states.  Components that are not square (as many variables as constraints) join the

@@ -6,9 +6,10 @@ indexing (about 0.4 us per entry): on the shear cube at N = 3 (3.56 M Jacobian a
 that copy was a quarter of the whole solve.  Here the callbacks view IPOPT's buffers as NumPy arrays and
 fill them with one vectorised copy, or, for a problem object with ``fills_buffers``, let its ``jacobian``
 and ``hessian`` write into them (``out``: no full-size temporary of millions of entries).  Everything else
--- the library (the ``libipopt`` that cyipopt-wheels ships, with MUMPS), the options, the ``problem_obj`` protocol of ``cyipopt.Problem`` (``objective``,
-``gradient``, ``constraints``, ``jacobian``, ``jacobianstructure``, ``hessian``, ``hessianstructure``,
-``intermediate``) and the ``solve`` result -- is the same, so a callback object works with either.
+-- the library (the ``libipopt`` that cyipopt-wheels ships, with MUMPS), the options, the ``problem_obj``
+protocol of ``cyipopt.Problem`` (``objective``, ``gradient``, ``constraints``, ``jacobian``,
+``jacobianstructure``, ``hessian``, ``hessianstructure``, ``intermediate``) and the ``solve`` result -- is the
+same, so a callback object works with either.
 
 Evaluation errors: a callback raising ``cyipopt.CyIpoptEvaluationError`` returns "evaluation failed" to
 IPOPT, which then shortens the step; any other exception (``KeyboardInterrupt`` included) stops IPOPT at

@@ -339,11 +339,6 @@ class GreyBoxRows:
                 yield at, values
                 at += len(values)
 
-    def hessian_values(self, x: np.ndarray, lam: np.ndarray) -> np.ndarray:
-        """Values in :meth:`hessian_structure` order for the multipliers ``lam`` of the grey-box rows."""
-        parts = [values for _, values in self.hessian_parts(x, lam)]
-        return np.concatenate(parts) if parts else np.zeros(0)
-
     # -- solution ----------------------------------------------------------------------------------
     def block_rows(self, block) -> tuple[slice, slice]:
         """(equality rows, output rows) of ``block`` as slices of the NLP's rows."""

@@ -898,7 +898,7 @@ class CompiledRows:
 
 
 __all__ = [
-    "PARAM", "scatter_add", "VariableIndex", "CompiledTerm", "TermCompiler", "split_sum", "TemplateGroup",
-    "TemplateCollector", "build_casadi_expression", "TemplateKernels", "JIT_OPTIONS", "jit_compiled",
+    "PARAM", "scatter_add", "scatter_into", "VariableIndex", "CompiledTerm", "TermCompiler", "split_sum",
+    "TemplateGroup", "TemplateCollector", "build_casadi_expression", "TemplateKernels", "JIT_OPTIONS", "jit_compiled",
     "BatchedTemplate", "CompiledRows",
 ]
