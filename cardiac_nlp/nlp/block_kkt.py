@@ -162,7 +162,7 @@ class _JacobianPattern:
     (rows ``rr``, columns ``cr``).  ``handles`` holds one MKL PARDISO handle per matrix type, whose symbolic
     analysis (METIS ordering, supernodes) serves every state of the pattern, with one numeric factor slot
     per state (PARDISO's ``maxfct``): one analysis instead of one per state, and the analysis's 1.1 MB of
-    permanent memory once instead of per state (shear cube N = 3: 60 states of six patterns, 85 MB less at
+    permanent memory once instead of per state (shear cube N = 3: 60 states of three patterns, 85 MB less at
     the peak).
     """
 
