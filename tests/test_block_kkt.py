@@ -171,3 +171,52 @@ def test_repeated_off_diagonal_entries_are_summed_by_the_whole_matrix():
     assert status == _OK and negative == int((np.linalg.eigvalsh(A) < 0).sum())
     b = np.random.default_rng(4).standard_normal((A.shape[0], 2))
     np.testing.assert_allclose(system.solve(b), np.linalg.solve(A, b), rtol=1e-8, atol=1e-10)
+
+
+def _ma27_call(lib, A, irn, jcn, a, rhs):
+    """IPOPT's MA27 calls on the entry library: analysis, factorisation, one solve; (info of the
+    factorisation, solution)."""
+    import ctypes
+
+    n, nz = A.shape[0], len(irn)
+    i32 = lambda *shape: np.zeros(shape, np.int32)  # noqa: E731
+    ptr = lambda arr: arr.ctypes.data_as(ctypes.c_void_p)  # noqa: E731
+    icntl, cntl, info = i32(30), np.zeros(5), i32(20)
+    ikeep, iw, iw1 = i32(3 * n), i32(8), i32(2 * n)
+    nsteps, maxfrt, n_c, nz_c, la, liw = (np.array([v], np.int32) for v in (0, 0, n, nz, nz, 8))
+    ops = np.zeros(1)
+    lib.ma27id(ptr(icntl), ptr(cntl))
+    lib.ma27ad(ptr(n_c), ptr(nz_c), ptr(irn), ptr(jcn), ptr(iw), ptr(liw), ptr(ikeep), ptr(iw1), ptr(nsteps),
+               ptr(i32(1)), ptr(icntl), ptr(cntl), ptr(info), ptr(ops))
+    assert info[0] == 0 and ikeep[0] > 0
+    values = a.copy()
+    lib.ma27bd(ptr(n_c), ptr(nz_c), ptr(irn), ptr(jcn), ptr(values), ptr(la), ptr(iw), ptr(liw), ptr(ikeep),
+               ptr(nsteps), ptr(maxfrt), ptr(iw1), ptr(icntl), ptr(cntl), ptr(info))
+    factorisation = info.copy()
+    x = np.array(rhs, float)
+    lib.ma27cd(ptr(n_c), ptr(values), ptr(la), ptr(iw), ptr(liw), ptr(np.zeros(1)), ptr(maxfrt), ptr(x),
+               ptr(iw1), ptr(nsteps), ptr(icntl), ptr(info))
+    return factorisation, x
+
+
+def test_ma27_entry_points_reach_the_registered_solver_and_a_later_solve_reuses_its_analysis():
+    import ctypes
+
+    from cardiac_nlp.nlp.block_kkt import entry_library
+
+    A, irn, jcn, a, n_x, glob = _kkt(seed=17)
+    lib = ctypes.CDLL(str(entry_library()))
+    owner = BlockEliminationKKT(n_x, A.shape[0] - n_x, glob)
+    b = np.random.default_rng(5).standard_normal(A.shape[0])
+    for solve in range(2):
+        with owner.active():
+            info, x = _ma27_call(lib, A, irn, jcn, a, b)
+        assert info[0] == _OK and info[14] == int((np.linalg.eigvalsh(A) < 0).sum())
+        np.testing.assert_allclose(x, np.linalg.solve(A, b), rtol=1e-8, atol=1e-10)
+        assert owner.counts["reused_analyses"] == solve and owner.counts["block_factorizations"] == 1
+    assert len(owner.systems) == 1  # kept for the next solve of the same structure
+    A2, irn2, jcn2, a2, _, _ = _kkt(seed=19)  # same sizes, another pattern: a new analysis replaces the old
+    with owner.active():
+        info, x = _ma27_call(lib, A2, irn2, jcn2, a2, b)
+    np.testing.assert_allclose(x, np.linalg.solve(A2, b), rtol=1e-8, atol=1e-10)
+    assert owner.counts["reused_analyses"] == 0 and len(owner.systems) == 1
