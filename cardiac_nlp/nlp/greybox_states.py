@@ -365,7 +365,7 @@ class EquilibriumGreyBox(ExternalGreyBoxModel):
         parts = [b.hessian(W, M, Lam)]
         for i, o, _, asm, lower, _, _ in self._volumes:
             parts.append(self._lam_out[i] * asm.matrix(o.volume.hessian_blocks(W[o.state])).data[lower])
-        return np.concatenate(parts)
+        return np.concatenate(parts) if len(parts) > 1 else parts[0]  # no copy of millions of entries
 
     def evaluate_jacobian_equality_constraints(self):
         return sp.coo_matrix((self.jacobian_equality_values(), self._equality_structure()),
