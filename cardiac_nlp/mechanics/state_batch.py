@@ -507,10 +507,22 @@ class StateBatch:
                 Lam[state] += mu * e
         return Lam
 
+    @property
+    def hess_entries_per_state(self) -> int:
+        """Entries of one state's lower-triangle Hessian (:meth:`hessian` holds K of them)."""
+        return self._hess_local[0].size
+
     def hessian(self, W, M, Lam) -> np.ndarray:
         """Lower-triangle values of  sum_k Hess_{(w_F,k, m_k)} Lambda_k^T R(w_k, m_k)  in
-        :meth:`hessian_structure` order; ``Lam`` (K, n_dofs) from :meth:`multipliers`.
-        Computed group of states by group (``_state_groups``)."""
+        :meth:`hessian_structure` order; ``Lam`` (K, n_dofs) from :meth:`multipliers`."""
+        out = np.empty(self.K * self.hess_entries_per_state)
+        for at, values in self.hessian_parts(W, M, Lam):
+            out[at:at + values.size] = values
+        return out
+
+    def hessian_parts(self, W, M, Lam):
+        """(offset, values): :meth:`hessian` state by state, computed group of states by group
+        (``_state_groups``), so that a caller can scatter each state's values without the whole array."""
         c = self._evaluate(W, M, "points")
         K, nc, npt = self.K, self.nc, self.nc * self.nq
         Lam = np.asarray(Lam, float).reshape(K, self.n_dofs)
@@ -518,8 +530,7 @@ class StateBatch:
         G = self._gradients(lam_u)
         mu = self._p1_points(Lam[:, self.n_u:])
         ctrl = self._control_columns
-        per = self._hess_local[0].size  # one state's lower-triangle entries
-        out = np.empty(K * per)
+        per = self.hess_entries_per_state
         for group in self._state_groups():
             points, cells = self._group_points(c, group)
             pts = slice(group.start * npt, group.stop * npt)
@@ -539,9 +550,8 @@ class StateBatch:
             for i, k in enumerate(group):
                 s = slice(i * nc, (i + 1) * nc)
                 blocks = [He[s]] + [fh[i] for fh in facet_H] + [Hum[s], Hum[s].transpose(0, 2, 1), Hmm_e[s]]
-                out[k * per:(k + 1) * per] = self._assemble(self._hess_asm, blocks)[self._hess_lower]
+                yield k * per, self._assemble(self._hess_asm, blocks)[self._hess_lower]
         self.stats["hessians"] += 1
-        return out
 
     def _control_block(self, Hmm, K: int) -> np.ndarray:
         """(K*nc, n_loc, n_loc): sum_q dx basis_q^T Hmm_q basis_q per cell, of K states."""

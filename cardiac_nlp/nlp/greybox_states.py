@@ -357,15 +357,22 @@ class EquilibriumGreyBox(ExternalGreyBoxModel):
 
     def hessian_lagrangian_values(self):
         """The values of :meth:`evaluate_hessian_lagrangian` in the declared order."""
+        return np.concatenate([values for _, values in self.hessian_lagrangian_parts()])
+
+    def hessian_lagrangian_parts(self):
+        """(offset, values): :meth:`hessian_lagrangian_values` state by state (the batch's states, then the
+        volumes), for a solver that scatters them without the whole array."""
         self.stats["hessians"] += 1
         W, M = self._states()
         b = self.batch
         mu = np.array([self._lam_out[i] for i, o in enumerate(self.outputs) if o.kind == "reaction"])
         Lam = b.multipliers(self._lam_eq.reshape(b.K, b.n_free), mu)
-        parts = [b.hessian(W, M, Lam)]
+        yield from b.hessian_parts(W, M, Lam)
+        at = b.K * b.hess_entries_per_state
         for i, o, _, asm, lower, _, _ in self._volumes:
-            parts.append(self._lam_out[i] * asm.matrix(o.volume.hessian_blocks(W[o.state])).data[lower])
-        return np.concatenate(parts) if len(parts) > 1 else parts[0]  # no copy of millions of entries
+            values = self._lam_out[i] * asm.matrix(o.volume.hessian_blocks(W[o.state])).data[lower]
+            yield at, values
+            at += values.size
 
     def evaluate_jacobian_equality_constraints(self):
         return sp.coo_matrix((self.jacobian_equality_values(), self._equality_structure()),

@@ -329,6 +329,13 @@ class GreyBoxRows:
             st = b.hess[0][0] if len(b.hess) == 1 else None
             if st is not None and st.declared and hasattr(b.model, "hessian_lagrangian_values"):
                 self._set_multipliers(b, lam_eq, lam_out)
+                if st.keep is None and hasattr(b.model, "hessian_lagrangian_parts"):
+                    end = at
+                    for offset, values in b.model.hessian_lagrangian_parts():
+                        yield at + offset, values
+                        end = max(end, at + offset + len(values))
+                    at = end
+                    continue
                 values = _take(b.model.hessian_lagrangian_values(), st.keep)
                 yield at, values
                 at += len(values)
