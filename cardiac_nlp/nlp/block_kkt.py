@@ -595,13 +595,13 @@ class _System:
             self.counts["symmetric_cores"] = sum(blk.J.symmetric for blk in self.blocks)
             return _OK, self.n_negative_blocks + int((w < 0).sum())
         self.counts["general_factorizations"] += 1
+        if self.general is None and self.mode == "blocks":  # a regularised constraint block: whole from here on
+            self._general_pattern(*self._entries(irn, jcn, diagonal_only=False))
+        values = a[self.general_pos]
         if self.general is None:
-            if self.mode == "blocks":  # a regularised constraint block: the whole matrix from here on
-                self._general_pattern(*self._entries(irn, jcn, diagonal_only=False))
             # symmetric indefinite: Bunch-Kaufman pivots with scaling and weighted matching (saddle points)
-            self.general = MKLPardiso(self.indptr, self.indices, -2, a[self.general_pos],
-                                      settings={10: 1, 12: 1, 20: 1})
-        self.general.factorize(a[self.general_pos])
+            self.general = MKLPardiso(self.indptr, self.indices, -2, values, settings={10: 1, 12: 1, 20: 1})
+        self.general.factorize(values)
         self.use_general = True
         if self.general.iparm[13] > 0:
             return _SINGULAR, 0
@@ -760,7 +760,6 @@ class BlockEliminationKKT:
             else:
                 # an earlier solve's systems go before the new analysis allocates
                 self.systems = {k: v for k, v in self.systems.items() if k in self._claimed}
-                _release_free_memory()
                 k = self._next_key
                 self._next_key += 1
                 self.systems[k] = _System(self, n, irn_v, jcn_v)

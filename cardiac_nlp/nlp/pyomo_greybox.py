@@ -200,6 +200,7 @@ class GreyBoxRows:
                 b.hess.append((st, kind))
                 row, col = st.coordinates()
                 st.keep = _kept(keep_col[row] & keep_col[col])
+                st.nnz = row.size if st.keep is None else st.keep.size
                 del row, col
         self.nnz_jacobian = sum((b.jac_eq.nnz if b.n_eq else 0) + (b.jac_out.nnz + b.n_out if b.n_out else 0)
                                 for b in self.blocks)
@@ -330,11 +331,9 @@ class GreyBoxRows:
             if st is not None and st.declared and hasattr(b.model, "hessian_lagrangian_values"):
                 self._set_multipliers(b, lam_eq, lam_out)
                 if st.keep is None and hasattr(b.model, "hessian_lagrangian_parts"):
-                    end = at
                     for offset, values in b.model.hessian_lagrangian_parts():
                         yield at + offset, values
-                        end = max(end, at + offset + len(values))
-                    at = end
+                    at += st.nnz
                     continue
                 values = _take(b.model.hessian_lagrangian_values(), st.keep)
                 yield at, values
