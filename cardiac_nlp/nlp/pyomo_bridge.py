@@ -112,7 +112,7 @@ class PyomoNLP:
         self._read_variable_data()
         self.greybox.finalize(self.x0)
         self._n_algebraic = len(self.pyomo_constraints)
-        self._hessian_maps: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._hessian_maps: tuple | None = None  # (nnz, objective, constraints, grey-box): slices or index arrays
         self.build_breakdown = {"walk_s": walked - started, "compile_s": compiled - walked,
                                 "bounds_s": perf_counter() - compiled}
         self.build_seconds = perf_counter() - started
@@ -175,31 +175,41 @@ class PyomoNLP:
         return out
 
     def hessian_structure(self) -> tuple[np.ndarray, np.ndarray]:
-        """(rows, cols), rows >= cols, of the lower triangle of the Lagrangian Hessian."""
-        rows, cols, _, _ = self._hessian_structure_maps()
-        return rows, cols
+        """(rows, cols), rows >= cols, of the lower triangle of the Lagrangian Hessian: the entries of the
+        objective, the algebraic constraints and the grey-box blocks in their own order when no two of
+        them share a place (built on each call, nothing of the size of the Hessian is kept), else the
+        distinct places in sorted order."""
+        layout = self._hessian_structure_maps()
+        if isinstance(layout[3], slice):
+            parts = self._hessian_entry_parts()
+            return (np.concatenate([compact_index(r, self.n) for r, _ in parts]),
+                    np.concatenate([compact_index(c, self.n) for _, c in parts]))
+        return self._hessian_places
 
     def hessian(self, x: np.ndarray, lam: np.ndarray, obj_factor: float, curvature: bool = True,
                 out: np.ndarray | None = None) -> np.ndarray:
         """Lower-triangular non-zeros of ``obj_factor * Hess(s f) + sum_i lam_i Hess(g_i)`` (without the
         constraints' term if not ``curvature``: the Gauss-Newton Lagrangian Hessian of a least-squares f),
         accumulated into ``out`` if given (the solver's buffer)."""
-        rows, _, objective_map, constraint_map = self._hessian_structure_maps()
-        nnz = rows.size
+        nnz, objective_at, constraint_at, greybox_at = self._hessian_structure_maps()
         lam = np.asarray(lam, dtype=float)
         m_alg = self._n_algebraic
         if out is None:
             out = np.zeros(nnz)
         else:
             out[:] = 0.0
-        if curvature:
-            scatter_into(out, constraint_map, self._constraint_rows.hessian_entries(x, lam[:m_alg]))
-        if obj_factor != 0.0 and objective_map.size:
+        if curvature and _size(constraint_at):
+            _place(out, constraint_at, self._constraint_rows.hessian_entries(x, lam[:m_alg]))
+        if obj_factor != 0.0 and _size(objective_at):
             weight = np.array([obj_factor * self.objective_sign])
-            scatter_into(out, objective_map, self._objective_rows.hessian_entries(x, weight))
+            _place(out, objective_at, self._objective_rows.hessian_entries(x, weight))
         if curvature and self.greybox.n_rows:
             for at, values in self.greybox.hessian_parts(x, lam[m_alg:]):
-                scatter_into(out, self._greybox_hessian_map[at:at + len(values)], values)
+                if isinstance(greybox_at, slice):
+                    start = greybox_at.start + at
+                    out[start:start + len(values)] += values
+                else:
+                    scatter_into(out, greybox_at[at:at + len(values)], values)
         return out
 
     def objective_hessian_structure(self) -> tuple[np.ndarray, np.ndarray]:
@@ -270,23 +280,46 @@ class PyomoNLP:
         self.x_upper = np.array([np.inf if ub is None else ub for _, ub in bounds], dtype=float)
         self.x0 = self.current_x()
 
+    def _hessian_entry_parts(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """(rows, cols) of the Hessian entries of the objective, the algebraic constraints and the grey-box
+        blocks, duplicates included (the templates bind their Hessian buffers on this call)."""
+        return [self._objective_rows.hessian_entry_structure(), self._constraint_rows.hessian_entry_structure(),
+                self.greybox.hessian_structure()]
+
     def _hessian_structure_maps(self):
+        """(nnz, where the objective's, the constraints' and the grey-box's entries go): a slice of the
+        structure when every entry of the three has its own place, else an index array per entry into the
+        sorted distinct places (:attr:`_hessian_places`)."""
         if self._hessian_maps is None:
-            objective_rows, objective_cols = self._objective_rows.hessian_entry_structure()
-            constraint_rows, constraint_cols = self._constraint_rows.hessian_entry_structure()
-            greybox_rows, greybox_cols = self.greybox.hessian_structure()
-            keys = np.concatenate([objective_rows.astype(np.int64) * self.n + objective_cols,
-                                   constraint_rows.astype(np.int64) * self.n + constraint_cols,
-                                   greybox_rows.astype(np.int64) * self.n + greybox_cols])
+            parts = self._hessian_entry_parts()
+            n = max(self.n, 1)
+            keys = np.concatenate([r.astype(np.int64) * n + c for r, c in parts])
+            sizes = [r.size for r, _ in parts]
+            del parts
             unique_keys, position = np.unique(keys, return_inverse=True)
             del keys
+            if unique_keys.size == position.size:
+                ends = np.cumsum(sizes)
+                self._hessian_maps = (int(position.size),) + tuple(slice(int(e - s), int(e))
+                                                                  for s, e in zip(sizes, ends))
+                return self._hessian_maps
             position = compact_index(position, unique_keys.size)
-            n = max(self.n, 1)
-            n_obj, n_con = objective_rows.size, constraint_rows.size
-            self._hessian_maps = (compact_index(unique_keys // n, n), compact_index(unique_keys % n, n),
-                                  position[:n_obj], position[n_obj:n_obj + n_con])
-            self._greybox_hessian_map = position[n_obj + n_con:]
+            self._hessian_places = (compact_index(unique_keys // n, n), compact_index(unique_keys % n, n))
+            ends = np.cumsum(sizes)
+            self._hessian_maps = (int(unique_keys.size),) + tuple(position[e - s:e] for s, e in zip(sizes, ends))
         return self._hessian_maps
+
+
+def _size(where) -> int:
+    return where.stop - where.start if isinstance(where, slice) else where.size
+
+
+def _place(out: np.ndarray, where, values: np.ndarray) -> None:
+    """``out[where] += values``: ``where`` a slice (distinct places in order) or an index array (summed)."""
+    if isinstance(where, slice):
+        out[where] += values
+    else:
+        scatter_into(out, where, values)
 
 
 def _active_objective(model):
