@@ -85,12 +85,13 @@ def test_block_solve_and_inertia_match_dense_linear_algebra(symmetric_core):
     owner, system = _system(A, irn, jcn, n_x, glob)
     assert system.mode == "blocks" and owner.counts["blocks"] == 3 and owner.counts["coupling"] == len(glob)
     assert all(len(b.J.rr) == 1 for b in system.blocks)  # the output row is split off the core
-    status, negative = system.factorize(a.copy(), irn, jcn)
+    values = a.copy()
+    status, negative = system.factorize(values, irn, jcn)
     assert status == _OK and owner.counts["block_factorizations"] == 1
     assert negative == int((np.linalg.eigvalsh(A) < 0).sum())
     assert owner.counts["symmetric_cores"] == (3 if symmetric_core else 0)
     b = np.random.default_rng(1).standard_normal((A.shape[0], 3))
-    x = system.solve(b)
+    x = system.solve(b, values)
     np.testing.assert_allclose(A @ x, b, atol=1e-10 * np.abs(b).max())
     np.testing.assert_allclose(x, np.linalg.solve(A, b), rtol=1e-8, atol=1e-10)
 
@@ -101,10 +102,13 @@ def test_states_of_one_pattern_share_its_analysis_and_ordering(symmetric_core):
     owner, system = _system(A, irn, jcn, n_x, glob)
     assert len({id(b.J.pattern) for b in system.blocks}) == 1
     # the states lie in the matrix alike: one copy of their relative positions and Hessian pattern
-    assert len({id(b.J.core_a) for b in system.blocks}) == 1 and len({b.J.base for b in system.blocks}) == 4
+    assert len({id(b.J.core_a.offset) for b in system.blocks}) == 1
+    assert len({int(b.J.core_a.starts[0]) for b in system.blocks}) == 4
     first = system.blocks[0]
-    assert all(b.H_pos is first.H_pos and np.shares_memory(b.H.indices, first.H.indices) for b in system.blocks)
-    status, negative = system.factorize(a.copy(), irn, jcn)
+    assert all(b.H_pos.offset is first.H_pos.offset and np.shares_memory(b.H.indices, first.H.indices)
+               for b in system.blocks)
+    values = a.copy()
+    status, negative = system.factorize(values, irn, jcn)
     assert status == _OK and negative == int((np.linalg.eigvalsh(A) < 0).sum())
     # one PARDISO analysis for the pattern, a numeric factor slot per state
     pattern = system.blocks[0].J.pattern
@@ -113,7 +117,7 @@ def test_states_of_one_pattern_share_its_analysis_and_ordering(symmetric_core):
     assert sorted(b.J.solver.slot for b in system.blocks) == [1, 2, 3, 4]
     assert all(b.J.solver.handle is pattern.handles[mtype][0] for b in system.blocks)
     b = np.random.default_rng(3).standard_normal((A.shape[0], 2))
-    np.testing.assert_allclose(system.solve(b), np.linalg.solve(A, b), rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(system.solve(b, values), np.linalg.solve(A, b), rtol=1e-8, atol=1e-10)
 
 
 def test_inertia_counts_an_indefinite_reduced_hessian():
@@ -124,7 +128,8 @@ def test_inertia_counts_an_indefinite_reduced_hessian():
     A = A.copy()
     A[glob, glob] -= 1e3
     owner, system = _system(A, irn, jcn, n_x, glob)
-    status, negative = system.factorize(a.copy(), irn, jcn)
+    values = a.copy()
+    status, negative = system.factorize(values, irn, jcn)
     assert status == _OK
     assert negative == int((np.linalg.eigvalsh(A) < 0).sum()) > A.shape[0] - n_x
 
@@ -132,11 +137,12 @@ def test_inertia_counts_an_indefinite_reduced_hessian():
 def test_regularised_constraints_fall_back_to_the_whole_matrix():
     A, irn, jcn, a, n_x, glob = _kkt(seed=5, delta_c=1e-6)
     owner, system = _system(A, irn, jcn, n_x, glob)
-    status, negative = system.factorize(a.copy(), irn, jcn)
+    values = a.copy()
+    status, negative = system.factorize(values, irn, jcn)
     assert status == _OK and owner.counts["general_factorizations"] == 1
     assert negative == int((np.linalg.eigvalsh(A) < 0).sum())
     b = np.random.default_rng(2).standard_normal((A.shape[0], 2))
-    np.testing.assert_allclose(system.solve(b), np.linalg.solve(A, b), rtol=1e-6, atol=1e-8)
+    np.testing.assert_allclose(system.solve(b, values), np.linalg.solve(A, b), rtol=1e-6, atol=1e-8)
 
 
 def test_singular_state_jacobian_is_reported_to_ipopt_as_singular():
@@ -153,10 +159,11 @@ def test_one_state_is_factorised_whole():
     A, irn, jcn, a, n_x, glob = _kkt(seed=9, states=1)
     owner, system = _system(A, irn, jcn, n_x, glob)
     assert system.mode == "general"
-    status, negative = system.factorize(a.copy(), irn, jcn)
+    values = a.copy()
+    status, negative = system.factorize(values, irn, jcn)
     assert status == _OK and negative == int((np.linalg.eigvalsh(A) < 0).sum())
     b = np.random.default_rng(4).standard_normal(A.shape[0])
-    np.testing.assert_allclose(system.solve(b[:, None])[:, 0], np.linalg.solve(A, b), rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(system.solve(b[:, None], values)[:, 0], np.linalg.solve(A, b), rtol=1e-8, atol=1e-10)
 
 
 def test_repeated_off_diagonal_entries_are_summed_by_the_whole_matrix():
@@ -167,10 +174,11 @@ def test_repeated_off_diagonal_entries_are_summed_by_the_whole_matrix():
     a[k] *= 0.75
     owner, system = _system(A, irn, jcn, n_x, glob)
     assert system.mode == "general" and "repeated" in owner.counts["unstructured"]
-    status, negative = system.factorize(a.copy(), irn, jcn)
+    values = a.copy()
+    status, negative = system.factorize(values, irn, jcn)
     assert status == _OK and negative == int((np.linalg.eigvalsh(A) < 0).sum())
     b = np.random.default_rng(4).standard_normal((A.shape[0], 2))
-    np.testing.assert_allclose(system.solve(b), np.linalg.solve(A, b), rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(system.solve(b, values), np.linalg.solve(A, b), rtol=1e-8, atol=1e-10)
 
 
 def _ma27_call(lib, A, irn, jcn, a, rhs):

@@ -184,29 +184,38 @@ class MKLPardiso:
             raise SolverError("tangent matrix entries overflow single precision")
         return values
 
-    def factorize(self, data: np.ndarray, slot: int = 1) -> int:
-        """Numeric factorisation of ``data`` into factor ``slot`` (1 ... ``factors``)."""
+    def factorize(self, data: np.ndarray, slot: int = 1, keep: bool = True) -> int:
+        """Numeric factorisation of ``data`` into factor ``slot`` (1 ... ``factors``).  PARDISO reads the
+        matrix again in :meth:`solve` (for its iterative refinement): it is kept for that unless ``keep`` is
+        False, when every :meth:`solve` of the slot passes it instead."""
         data = self._values(data)
         z = np.zeros(1, dtype=self.dtype)
         self._call(22, data, z, z, 1, slot)
         if self.mtype == -2 and self.iparm[20] == 0 and self.iparm[13] > 0 and self.factors == 1:
             self.iparm[20] = 1  # a perturbed 1x1 pivot: Bunch-Kaufman from here on
             self._call(12, data, z, z, 1)
-        if slot == 1:
-            self._data = data  # PARDISO's iterative refinement reads the matrix during phase 33
-        else:
-            self._slots[slot] = data
+        if keep:
+            if slot == 1:
+                self._data = data  # PARDISO's iterative refinement reads the matrix during phase 33
+            else:
+                self._slots[slot] = data
         self.generation += 1
         return self.generation
 
-    def solve(self, b: np.ndarray, transpose: bool = False, slot: int = 1) -> np.ndarray:
+    def solve(self, b: np.ndarray, transpose: bool = False, slot: int = 1, data: np.ndarray | None = None) -> np.ndarray:
+        """The solution with factor ``slot`` of the matrix ``data`` (the one kept by :meth:`factorize` if
+        None)."""
         b = np.asarray(b, dtype=float)
         nrhs = 1 if b.ndim == 1 else b.shape[1]
         bf = np.asfortranarray(b, dtype=self.dtype)
         x = np.zeros_like(bf, order="F")
+        if data is None:
+            data = self._data if slot == 1 else self._slots[slot]
+        else:
+            data = np.ascontiguousarray(data, dtype=self.dtype)
         self.iparm[11] = 2 if transpose else 0
         try:
-            self._call(33, self._data if slot == 1 else self._slots[slot], bf, x, nrhs, slot)
+            self._call(33, data, bf, x, nrhs, slot)
         finally:
             self.iparm[11] = 0
         return np.ascontiguousarray(x, dtype=float)

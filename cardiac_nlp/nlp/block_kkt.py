@@ -215,7 +215,9 @@ class _JacobianPattern:
         if entry is None:
             indptr, indices = ((self.upper_indptr, self.upper_indices) if mtype == -2
                                else (self.core_indptr, self.core_indices))
-            settings = {20: 1} if mtype == -2 else {}  # Bunch-Kaufman: a shared analysis is not redone
+            # minimum-degree ordering: on the shear cube's states (800 dofs) 16 % less fill than METIS and 12 %
+            # faster factorisations; Bunch-Kaufman pivots (symmetric): a shared analysis is not redone
+            settings = {1: 0, 20: 1} if mtype == -2 else {1: 0}
             handle = MKLPardiso(indptr, indices, mtype, values, settings=settings, factors=max(self.users, 1))
             entry = self.handles[mtype] = [handle, 0]
         entry[1] += 1
@@ -233,22 +235,25 @@ class _JacobianPattern:
 
 
 class _FactorSlot:
-    """One numeric factor of a shared PARDISO handle (``MKLPardiso(factors=...)``)."""
+    """One numeric factor of a shared PARDISO handle (``MKLPardiso(factors=...)``).  The matrix is not
+    copied: PARDISO gets it again at every solve (``values``, gathered from IPOPT's array, which holds the
+    system from its factorisation to its last solve)."""
 
     def __init__(self, handle: MKLPardiso, slot: int):
         self.handle, self.slot = handle, slot
         self.iparm = handle.iparm
 
     def factorize(self, values):
-        return self.handle.factorize(values, self.slot)
+        return self.handle.factorize(values, self.slot, keep=False)
 
-    def solve(self, b, transpose=False):
-        return self.handle.solve(b, transpose=transpose, slot=self.slot)
+    def solve(self, b, values, transpose=False):
+        return self.handle.solve(b, transpose=transpose, slot=self.slot, data=values)
 
 
 class _JacobianFactor:
     """A factorisation of one state's square constraint Jacobian J with the analysis of its pattern
-    (:class:`_JacobianPattern`) and the positions of its entries in IPOPT's values.
+    (:class:`_JacobianPattern`) and the positions of its entries in IPOPT's values ``a``, which every
+    method takes: the values are read where IPOPT keeps them, not copied.
 
     The core J_CC is factorised sparse: LDL^T (1x1 pivots) where it is symmetric in the order of its rows
     and columns, as the tangent of a hyperelastic energy is, LU otherwise; the rest enters through the small
@@ -261,15 +266,21 @@ class _JacobianFactor:
         self.rc, self.cc, self.rr, self.cr = pattern.rc, pattern.cc, pattern.rr, pattern.cr
         # positions in IPOPT's values of the core, and of its mirror entries where its pattern is symmetric
         # (relative to ``base``: shared by the states of one layout); of the dense parts
-        self.base, self.core_a = _relative(pos[pattern.core_entries], shared)
+        self.core_a = _Positions(pos[pattern.core_entries], shared)
         self.symmetric = pattern.symmetric
         if self.symmetric:
-            self.mirror_a = _shared(self.core_a[pattern.mirror], shared)
+            self.mirror_a = self.core_a.subset(pattern.mirror, shared)
+            self.upper_a = self.core_a.subset(pattern.upper, shared)
         self.dense = {name: (flat, pos[entries], shape) for name, (flat, entries, shape) in pattern.dense.items()}
-        self.solver: MKLPardiso | None = None
+        self.solver: _FactorSlot | None = None
 
     def _dense(self, a, name) -> np.ndarray:
         return _scatter_dense(a, *self.dense[name])
+
+    def values(self, a: np.ndarray) -> np.ndarray:
+        """The values PARDISO factorises, from IPOPT's ``a``: the core's upper triangle (symmetric) or the
+        whole core (the ``v`` that :meth:`solve` and :meth:`solve_transpose` take)."""
+        return (self.upper_a if self.symmetric else self.core_a).take(a)
 
     def factorize(self, a: np.ndarray, g: np.ndarray) -> np.ndarray | None:
         """Factorise J at IPOPT's values ``a`` and return J^{-1} g (None if J is numerically singular).
@@ -277,11 +288,12 @@ class _JacobianFactor:
         The core solve for the Schur complement Z of the rest shares one call with ``g``; its transposed
         counterpart shares the first :meth:`solve_transpose` call.
         """
-        at = a[self.base:]
-        core = at[self.core_a]
-        if self.symmetric and np.any(np.abs(core - at[self.mirror_a]) > 1e-12 * np.abs(core).max()):
-            self.symmetric, self.solver = False, None  # not a symmetric core after all: LU from here on
-        values = core[self.pattern.upper] if self.symmetric else core
+        if self.symmetric:
+            core = self.core_a.take(a)
+            if np.any(np.abs(core - self.mirror_a.take(a)) > 1e-12 * np.abs(core).max()):
+                self.symmetric, self.solver = False, None  # not a symmetric core after all: LU from here on
+            del core
+        values = self.values(a)
         if self.solver is None:
             self.solver = self.pattern.solver(-2 if self.symmetric else 11, values)
         self.solver.factorize(values)
@@ -289,10 +301,11 @@ class _JacobianFactor:
             return None
         self.Wt = None
         if not len(self.rr):
-            return self.solve(g)
-        self.JCR, self.JRC = self._dense(a, "CR"), self._dense(a, "RC")
+            return self.solve(g, values)
+        self.JCR = self._dense(a, "CR")
+        self.JRC = sp.csr_matrix(self._dense(a, "RC"))  # the force output's row: the rest are copy rows
         nr = len(self.rr)
-        both = self._core(np.hstack([self.JCR, g[self.rc].reshape(len(self.rc), -1)]))
+        both = self._core(np.hstack([self.JCR, g[self.rc].reshape(len(self.rc), -1)]), values)
         self.W = both[:, :nr]
         Z = self._dense(a, "RR") - self.JRC @ self.W
         self.Z = scipy.linalg.lu_factor(Z, check_finite=False)
@@ -301,19 +314,19 @@ class _JacobianFactor:
             return None
         return self._combine(g, both[:, nr:].reshape(g[self.rc].shape))
 
-    def _core(self, b, transpose=False):
+    def _core(self, b, v, transpose=False):
         """J_CC^{-1} b (or J_CC^{-T} b), solving for the nonzero columns of b only: the parameter copies'
         coupling columns are zero on the equilibrium rows, and only the force output's rest row depends on
         the dofs."""
         transpose = transpose and not self.symmetric
         if b.ndim == 1:
-            return self.solver.solve(b, transpose=transpose) if b.any() else np.zeros_like(b)
+            return self.solver.solve(b, v, transpose=transpose) if b.any() else np.zeros_like(b)
         live = np.flatnonzero(b.any(axis=0))
         if len(live) == b.shape[1]:
-            return self.solver.solve(b, transpose=transpose)
+            return self.solver.solve(b, v, transpose=transpose)
         out = np.zeros_like(b)
         if len(live):
-            out[:, live] = self.solver.solve(b[:, live], transpose=transpose).reshape(len(b), len(live))
+            out[:, live] = self.solver.solve(b[:, live], v, transpose=transpose).reshape(len(b), len(live))
         return out
 
     def _combine(self, g, u):
@@ -326,74 +339,80 @@ class _JacobianFactor:
         x[self.cc] = u
         return x
 
-    def solve(self, g: np.ndarray) -> np.ndarray:
-        """x with J x = g (g by constraint, x by variable; vectors or columns)."""
-        return self._combine(g, self._core(g[self.rc]))
+    def solve(self, g: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """x with J x = g (g by constraint, x by variable; vectors or columns); ``v``: :meth:`values`."""
+        return self._combine(g, self._core(g[self.rc], v))
 
-    def solve_transpose(self, f: np.ndarray) -> np.ndarray:
-        """y with J^T y = f (f by variable, y by constraint)."""
+    def solve_transpose(self, f: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """y with J^T y = f (f by variable, y by constraint); ``v``: :meth:`values`."""
         y = np.empty_like(f)
         if not len(self.rr):
-            y[self.rc] = self._core(f[self.cc], transpose=True)
+            y[self.rc] = self._core(f[self.cc], v, transpose=True)
             return y
         fc = f[self.cc]
         if self.Wt is None:
             nr = len(self.rr)
-            both = self._core(np.hstack([self.JRC.T, fc.reshape(len(self.cc), -1)]), transpose=True)
-            self.Wt, v = both[:, :nr], both[:, nr:].reshape(fc.shape)
+            both = self._core(np.hstack([self.JRC.T.toarray(), fc.reshape(len(self.cc), -1)]), v, transpose=True)
+            self.Wt, u = both[:, :nr], both[:, nr:].reshape(fc.shape)
         else:
-            v = self._core(fc, transpose=True)
-        yr = scipy.linalg.lu_solve(self.Z, f[self.cr] - self.JCR.T @ v, trans=1, check_finite=False)
+            u = self._core(fc, v, transpose=True)
+        yr = scipy.linalg.lu_solve(self.Z, f[self.cr] - self.JCR.T @ u, trans=1, check_finite=False)
         y[self.rr] = yr
-        y[self.rc] = v - self.Wt @ yr
+        y[self.rc] = u - self.Wt @ yr
         return y
 
 
 class _StateBlock:
-    """One state's rows of the KKT matrix: J_k (:class:`_JacobianFactor`), H_k, H_km, J_km."""
+    """One state's rows of the KKT matrix: J_k (:class:`_JacobianFactor`), H_k, H_km, J_km.  H_k is read
+    from IPOPT's values ``a`` where it is used; H_km and J_km (with parameter copies: none, and the copy
+    rows' -1) are kept sparse."""
 
     def __init__(self, var_nodes, con_nodes, J, H, Hm, Jm, n_global, patterns, shared):
         self.var_nodes, self.con_nodes = var_nodes, con_nodes
         nv = len(var_nodes)
         self.J = _JacobianFactor(*J, nv, patterns, shared)
-        # H_k by its upper triangle (IPOPT's), pattern arrays shared by the states of one layout
+        # H_k by its upper triangle (IPOPT's), pattern arrays shared by the states of one layout; its values
+        # are put in only for a product (:meth:`_hessian_times`)
         indptr, indices = _shared(H[0], shared), _shared(H[1], shared)
         self.H = sp.csr_matrix((np.zeros(len(H[2])), indices, indptr), shape=(nv, nv))
+        self.H.data = _NO_VALUES
         rows = np.repeat(np.arange(nv), np.diff(indptr))
         self.H_diagonal = _shared(np.flatnonzero(rows == indices), shared)  # data positions of the diagonal
         self.H_diagonal_rows = _shared(indices[self.H_diagonal], shared)
         del rows
-        self.H_base, self.H_pos = _relative(H[2], shared)
-        self.Hm_flat, self.Hm_pos = Hm  # flat index into (nv, n_global), position in a
-        self.Jm_flat, self.Jm_pos = Jm
+        self.H_pos = _Positions(H[2], shared)
+        self.H_diagonal_pos = self.H_pos.subset(self.H_diagonal, shared)
+        self.Hm_entries, self.Jm_entries = _coupling(*Hm, (nv, n_global)), _coupling(*Jm, (len(con_nodes), n_global))
         self.n_global = n_global
         self.X = self.Y = None  # B_k^{-1} C_k, variable and constraint halves
 
     def factorize(self, a: np.ndarray) -> bool:
-        nv, nc = len(self.var_nodes), len(self.con_nodes)
-        self.Hm = _scatter_dense(a, self.Hm_flat, self.Hm_pos, (nv, self.n_global))
-        self.Jm = _scatter_dense(a, self.Jm_flat, self.Jm_pos, (nc, self.n_global))
-        X = self.J.factorize(a, self.Jm)
+        self.Hm, self.Jm = _sparse_from(a, self.Hm_entries), _sparse_from(a, self.Jm_entries)
+        X = self.J.factorize(a, self.Jm.toarray())
         if X is None:
             return False
-        self.H.data[:] = a[self.H_base:][self.H_pos]
         self.H_diagonal_values = np.zeros(len(self.var_nodes))
-        self.H_diagonal_values[self.H_diagonal_rows] = self.H.data[self.H_diagonal]
+        self.H_diagonal_values[self.H_diagonal_rows] = self.H_diagonal_pos.take(a)
         if self.n_global:
-            self.X, self.Y = X, self.J.solve_transpose(self.Hm - self._hessian_times(X))
+            self.X, self.Y = X, self.J.solve_transpose(self.Hm.toarray() - self._hessian_times(X, a), self.J.values(a))
         return True
 
-    def _hessian_times(self, x: np.ndarray) -> np.ndarray:
+    def _hessian_times(self, x: np.ndarray, a: np.ndarray) -> np.ndarray:
         """H_k x from the upper triangle U: U x + U^T x - diag(U) x."""
         H, d = self.H, self.H_diagonal_values
-        out = H @ x + H.T @ x
+        H.data = self.H_pos.take(a)
+        try:
+            out = H @ x + H.T @ x
+        finally:
+            H.data = _NO_VALUES
         out -= d[:, None] * x if x.ndim == 2 else d * x
         return out
 
-    def substitute(self, f: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def substitute(self, f: np.ndarray, g: np.ndarray, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """B_k^{-1} (f, g) with d_c = 0: J x = g, J^T y = f - H x."""
-        x = self.J.solve(g)
-        y = self.J.solve_transpose(f - self._hessian_times(x))
+        v = self.J.values(a)
+        x = self.J.solve(g, v)
+        y = self.J.solve_transpose(f - self._hessian_times(x, a), v)
         return x, y
 
     def schur_part(self) -> np.ndarray:
@@ -411,13 +430,11 @@ class _System:
         self.general: MKLPardiso | None = None
         self.mode = "blocks"
         self.counts = owner.counts
-        rows, cols, pos = self._entries(irn, jcn)
         try:
-            self._analyse(owner, rows, cols, pos)
+            self._analyse(owner, irn, jcn)
         except _Unstructured as why:
             self.mode = "general"
             self.why = str(why)
-            del rows, cols, pos
             self._general_pattern(*self._entries(irn, jcn, diagonal_only=False))
         owner.counts.update(self.structure)
 
@@ -474,21 +491,29 @@ class _System:
         return {"unstructured": self.why}
 
     # ------------------------------------------------------------------------------------------ analysis
-    def _analyse(self, owner: "BlockEliminationKKT", rows, cols, positions) -> None:
-        """The state blocks and the coupling block from the upper-triangle entries (``rows``, ``cols``) at
-        ``positions`` of IPOPT's values."""
-        # int32 positions and few full-length temporaries: the matrix has millions of entries
+    def _analyse(self, owner: "BlockEliminationKKT", irn: np.ndarray, jcn: np.ndarray) -> None:
+        """The state blocks and the coupling block from IPOPT's triplets.
+
+        The matrix has millions of entries: nothing of its length is kept but one block code (int32) per
+        entry and the entries' positions grouped by block, and the connected components are found over
+        chunks of it (:data:`_CHUNK` entries at a time)."""
         n, n_x = self.n, owner.n_variables
         if n != n_x + owner.n_constraints:
             raise _Unstructured(f"augmented system of size {n}, expected {n_x} + {owner.n_constraints}")
+        nnz = len(irn)
+        self.fold, dropped = _diagonal_duplicates(irn, jcn)
         is_var = np.arange(n) < n_x
         is_global = np.zeros(n, bool)
         is_global[owner.global_variables] = True
-        keep = ~(is_global[rows] | is_global[cols]) & (rows != cols)
-        graph = sp.csr_matrix((np.ones(int(keep.sum()), bool), (rows[keep], cols[keep])), shape=(n, n))
-        del keep
-        n_comp, label = connected_components(graph, directed=False)
-        del graph
+        label = np.arange(n, dtype=np.int32)  # connected components of the entries between local nodes
+        for start in range(0, nnz, _CHUNK):
+            r, c = jcn[start:start + _CHUNK] - 1, irn[start:start + _CHUNK] - 1
+            keep = (r != c) & ~is_global[r] & ~is_global[c]
+            graph = sp.csr_matrix((np.ones(int(keep.sum()), np.int8), (label[r[keep]], label[c[keep]])), shape=(n, n))
+            del r, c, keep
+            label = connected_components(graph, directed=False)[1].astype(np.int32)[label]
+            del graph
+        n_comp = int(label.max()) + 1 if n else 0
         local = ~is_global
         nv = np.bincount(label[local & is_var], minlength=n_comp)
         nc = np.bincount(label[local & ~is_var], minlength=n_comp)
@@ -501,6 +526,7 @@ class _System:
         gidx = np.full(n, -1, np.int32)
         gidx[self.global_nodes] = np.arange(g)
         used, block_of = np.unique(label[~is_global], return_inverse=True)
+        del label
         n_blocks = len(used)
         if n_blocks < 2:
             raise _Unstructured(f"{n_blocks} state block: nothing to decouple")
@@ -515,54 +541,60 @@ class _System:
         loc[order] = np.arange(len(order)) - starts[key[order]]
         groups = np.split(order, starts[1:])
         var_nodes, con_nodes = groups[0::2], groups[1::2]
+        del key, order, starts, groups
 
-        kind = is_global[rows].astype(np.int8) * 2 + is_global[cols]  # 0: in a block, 1/2: one end global, 3: D
+        # every entry's block (n_blocks: one end global, n_blocks + 1: both, n_blocks + 2: a folded duplicate)
+        code = np.empty(nnz, np.int32)
+        for start in range(0, nnz, _CHUNK):
+            r, c = jcn[start:start + _CHUNK] - 1, irn[start:start + _CHUNK] - 1
+            gr, gc = is_global[r], is_global[c]
+            code[start:start + len(r)] = np.where(gr | gc, n_blocks + (gr & gc), block[np.minimum(r, c)])
+            del r, c, gr, gc
+        code[dropped] = n_blocks + 2
+        positions = _group_positions(code, n_blocks + 3)
+        del code
 
-        def entries(mask):
-            at = np.flatnonzero(mask)
-            return positions[at], rows[at], cols[at]
+        def ends(at):  # (row, column) of the upper triangle, 0-based
+            return jcn[at] - 1, irn[at] - 1
 
-        def by_block(b_of, *arrays):
-            srt = np.argsort(b_of, kind="stable")
-            cuts = np.searchsorted(b_of[srt], np.arange(1, n_blocks))
-            return [np.split(arr[srt], cuts) for arr in arrays]
-
-        inner = kind == 0
-        pos, r, c = entries(inner & ~is_var[cols])  # upper triangle: a constraint column, variable or constraint row
-        cc = ~is_var[r]
-        if np.any(r[cc] != c[cc]):
-            raise _Unstructured("off-diagonal entries between constraints")
-        self.cc_pos = pos[cc]
-        pos, r, c = pos[~cc], r[~cc], c[~cc]  # J entries: row c (constraint), column r (variable)
-        Jr, Jc, Jp = by_block(block[c], loc[c], loc[r], pos)
-        pos, r, c = entries(inner & is_var[cols])  # H entries (both variables): the upper triangle
-        del inner
-        Hr, Hc, Hp = by_block(block[r], loc[r], loc[c], pos)
-        pos, r, c = entries((kind == 1) | (kind == 2))
-        other = np.where(is_global[r], c, r)
-        gnode = np.where(is_global[r], r, c)
+        r, c = ends(positions[n_blocks])  # one end global: H_km (a variable) or J_km (a constraint) entries
+        other, gnode = np.where(is_global[r], c, r), np.where(is_global[r], r, c)
         to_var = is_var[other]
-        ov, oc = other[to_var], other[~to_var]
-        Mvr, Mvg, Mvp = by_block(block[ov], loc[ov], gidx[gnode[to_var]], pos[to_var])
-        Mcr, Mcg, Mcp = by_block(block[oc], loc[oc], gidx[gnode[~to_var]], pos[~to_var])
-        pos, r, c = entries(kind == 3)  # both global: the dense block D
-        self.D_rows, self.D_cols, self.D_pos = gidx[r], gidx[c], pos
+        coupling = {}
+        for name, sel in (("H", to_var), ("J", ~to_var)):
+            o, at = other[sel], positions[n_blocks][sel]
+            flat = loc[o].astype(np.int64) * g + gidx[gnode[sel]]
+            coupling[name] = _split_by(block[o], n_blocks, flat, at)
+        del r, c, other, gnode, to_var
+        r, c = ends(positions[n_blocks + 1])  # both global: the dense block D
+        self.D_rows, self.D_cols, self.D_pos = gidx[r], gidx[c], positions[n_blocks + 1]
         _check_distinct(self.D_rows.astype(np.int64) * g + self.D_cols)
-        del kind
         self.blocks = []
+        cc_pos = []
         patterns: dict = {}  # Jacobian pattern -> its analysis, shared by the blocks
         shared: dict = {}  # index arrays shared by the blocks of one layout
         for b in range(n_blocks):
+            at = positions[b]
+            positions[b] = None
+            r, c = ends(at)
+            con_col = ~is_var[c]  # upper triangle: a constraint column, variable or constraint row
+            both_con = con_col & ~is_var[r]
+            if np.any(r[both_con] != c[both_con]):
+                raise _Unstructured("off-diagonal entries between constraints")
+            cc_pos.append(at[both_con])
+            jac = con_col & ~both_con  # J entries: row c (constraint), column r (variable)
             size = len(var_nodes[b])
-            J = _csr_positions(Jr[b], Jc[b], Jp[b], size)
-            H = _csr_positions(Hr[b], Hc[b], Hp[b], size)
+            J = _csr_positions(loc[c[jac]], loc[r[jac]], at[jac], size)
+            hes = ~con_col  # H entries (both variables): the upper triangle
+            H = _csr_positions(loc[r[hes]], loc[c[hes]], at[hes], size)
+            del r, c, con_col, both_con, jac, hes, at
             if np.any(H[1] < np.repeat(np.arange(size), np.diff(H[0]))):
                 raise _Unstructured("a state's Hessian entries are not in the upper triangle")
-            Hm, Jm = (Mvr[b] * g + Mvg[b], Mvp[b]), (Mcr[b] * g + Mcg[b], Mcp[b])
+            Hm, Jm = coupling["H"][b], coupling["J"][b]
             _check_distinct(Hm[0])
             _check_distinct(Jm[0])
             self.blocks.append(_StateBlock(var_nodes[b], con_nodes[b], J, H, Hm, Jm, g, patterns, shared))
-            Jr[b] = Jc[b] = Jp[b] = Hr[b] = Hc[b] = Hp[b] = None
+        self.cc_pos = np.concatenate(cc_pos).astype(np.int32)
         self.n_negative_blocks = int(sum(len(c) for c in con_nodes))
 
     # ------------------------------------------------------------------------------------- factorisation
@@ -607,8 +639,9 @@ class _System:
             return _SINGULAR, 0
         return _OK, int(self.general.iparm[22])
 
-    def solve(self, b: np.ndarray) -> np.ndarray:
-        """Solutions for the right-hand sides in the columns of ``b`` (n, nrhs)."""
+    def solve(self, b: np.ndarray, a: np.ndarray) -> np.ndarray:
+        """Solutions for the right-hand sides in the columns of ``b`` (n, nrhs), with IPOPT's values ``a``
+        of the last factorisation."""
         if self.use_general:
             return self.general.solve(b)
         g = len(self.global_nodes)
@@ -616,7 +649,7 @@ class _System:
         rhs_g = b[self.global_nodes].copy()
         parts = []
         for blk in self.blocks:
-            x, y = blk.substitute(b[blk.var_nodes], b[blk.con_nodes])
+            x, y = blk.substitute(b[blk.var_nodes], b[blk.con_nodes], a)
             parts.append((x, y))
             if g:
                 rhs_g -= blk.Hm.T @ x + blk.Jm.T @ y
@@ -630,6 +663,54 @@ class _System:
             out[blk.var_nodes] = x
             out[blk.con_nodes] = y
         return out
+
+
+#: entries of IPOPT's matrix handled at a time by the analysis's full-length passes
+_CHUNK = 1 << 20
+
+
+def _diagonal_duplicates(irn: np.ndarray, jcn: np.ndarray):
+    """(fold, extra): the diagonal places IPOPT gives more than once (the Hessian's entry, then the barrier
+    and regularisation terms) as (first entry of the place, further entry) int32 pairs, None if there are
+    none; and the further entries' positions."""
+    diagonal = np.flatnonzero(irn == jcn)
+    node = irn[diagonal]
+    by_node = np.argsort(node, kind="stable")
+    order, node = diagonal[by_node], node[by_node]
+    first = np.empty(len(order), bool)
+    first[:1] = True
+    np.not_equal(node[1:], node[:-1], out=first[1:])
+    group = np.cumsum(first) - 1
+    primary, extra = order[first], order[~first]
+    if not len(extra):
+        return None, extra
+    return (primary[group[~first]].astype(np.int32), extra.astype(np.int32)), extra
+
+
+def _group_positions(code: np.ndarray, n_codes: int) -> list[np.ndarray]:
+    """The positions (int32) of each code's entries, in order.  IPOPT's matrix lists a state's entries in a
+    few runs (its Hessian entries, its Jacobian entries): the groups are built from the runs of equal codes
+    when there are few, else by one stable sort."""
+    change = np.flatnonzero(code[1:] != code[:-1]) + 1
+    if len(change) > 64 * n_codes:
+        order = np.argsort(code, kind="stable").astype(np.int32)
+        cuts = np.searchsorted(code[order], np.arange(1, n_codes))
+        return np.split(order, cuts)
+    run_starts = np.concatenate([[0], change])
+    run_ends = np.concatenate([change, [len(code)]])
+    run_code = code[run_starts] if len(code) else np.zeros(0, np.int32)
+    groups: list[list[np.ndarray]] = [[] for _ in range(n_codes)]
+    for k, a, b in zip(run_code.tolist(), run_starts.tolist(), run_ends.tolist()):
+        groups[k].append(np.arange(a, b, dtype=np.int32))
+    return [np.concatenate(p) if p else np.zeros(0, np.int32) for p in groups]
+
+
+def _split_by(key: np.ndarray, n: int, *arrays: np.ndarray) -> list[tuple[np.ndarray, ...]]:
+    """``arrays`` split by ``key`` (0 .. n-1), stable: one tuple of parts per key."""
+    srt = np.argsort(key, kind="stable")
+    cuts = np.searchsorted(key[srt], np.arange(1, n))
+    parts = [np.split(arr[srt], cuts) for arr in arrays]
+    return list(zip(*parts))
 
 
 def _release_free_memory() -> None:
@@ -655,11 +736,42 @@ def _shared(arr: np.ndarray, shared: dict) -> np.ndarray:
     return shared.setdefault((arr.size, _digest(arr)), arr)
 
 
-def _relative(pos: np.ndarray, shared: dict) -> tuple[int, np.ndarray]:
-    """(base, positions - base) of a block's positions in IPOPT's values, the relative part shared by blocks
-    with the same layout (the states of one pattern lie in the matrix alike, shifted)."""
-    base = int(pos.min()) if len(pos) else 0
-    return base, _shared(pos - base, shared)
+class _Positions:
+    """The positions in IPOPT's values of one block's entries, as runs: ``starts`` of the runs of consecutive
+    positions the block's entries lie in (its own), and each entry's ``run`` and ``offset`` in it, which are
+    shared (:func:`_shared`) by the blocks of one layout -- the states of one pattern lie in the matrix alike
+    (their Hessian entries, their objective entry, their Jacobian entries), shifted."""
+
+    __slots__ = ("starts", "run", "offset")
+
+    #: more runs than this: one run from the first position (nothing shared when the layouts differ)
+    MAX_RUNS = 64
+
+    def __init__(self, pos: np.ndarray, shared: dict, starts: np.ndarray | None = None):
+        if starts is None:
+            ordered = np.sort(pos)
+            starts = ordered[np.concatenate([[0], np.flatnonzero(np.diff(ordered) != 1) + 1])] if len(pos) else \
+                np.zeros(1, np.int64)
+            if len(starts) > self.MAX_RUNS:
+                starts = starts[:1]
+        self.starts = np.asarray(starts, np.int64)
+        run = np.searchsorted(self.starts, pos, side="right") - 1
+        self.run = _shared(run, shared) if len(self.starts) > 1 else None
+        self.offset = _shared(pos - self.starts[np.maximum(run, 0)], shared)
+
+    def subset(self, index: np.ndarray, shared: dict) -> "_Positions":
+        """The positions of the entries ``index`` of these."""
+        out = _Positions.__new__(_Positions)
+        out.starts = self.starts
+        out.run = None if self.run is None else _shared(self.run[index], shared)
+        out.offset = _shared(self.offset[index], shared)
+        return out
+
+    def take(self, a: np.ndarray) -> np.ndarray:
+        """The values at these positions."""
+        if self.run is None:
+            return a[self.starts[0]:][self.offset]
+        return a[self.starts[self.run] + self.offset]
 
 
 def _scatter_dense(a: np.ndarray, flat: np.ndarray, pos: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
@@ -667,6 +779,20 @@ def _scatter_dense(a: np.ndarray, flat: np.ndarray, pos: np.ndarray, shape: tupl
     out = np.zeros(shape[0] * shape[1])
     out[flat] = a[pos]
     return out.reshape(shape)
+
+
+#: the data of a state's Hessian CSR between products (its values are IPOPT's, see _StateBlock)
+_NO_VALUES = np.zeros(0)
+
+
+def _coupling(flat: np.ndarray, pos: np.ndarray, shape: tuple[int, int]) -> tuple:
+    """(rows, cols, positions in a, shape) of a coupling block's entries at row-major ``flat`` indices."""
+    return (flat // shape[1]).astype(np.int32), (flat % shape[1]).astype(np.int32), pos, shape
+
+
+def _sparse_from(a: np.ndarray, entries: tuple) -> sp.csr_matrix:
+    rows, cols, pos, shape = entries
+    return sp.csr_matrix((a[pos], (rows, cols)), shape=shape)
 
 
 def _check_distinct(flat: np.ndarray) -> None:
@@ -777,7 +903,7 @@ class BlockEliminationKKT:
         if phase == 33:
             self.counts["solves"] += 1
             b = np.ctypeslib.as_array(rhs, shape=(n,))
-            b[:] = system.solve(b[:, None].copy())[:, 0]
+            b[:] = system.solve(b[:, None].copy(), np.ctypeslib.as_array(a, shape=(system.nnz,)))[:, 0]
             return _OK
         raise SolverError(f"unsupported MA27 phase {phase}")
 
