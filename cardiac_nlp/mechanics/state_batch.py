@@ -43,9 +43,10 @@ from . import forms
 from .problem import Inputs, MechanicsProblem
 
 #: quadrature points per kernel call of the Jacobian and the Hessian: the states go through in groups of about
-#: this many points, so the point tangents and element matrices of all K states never exist at once (at
-#: N = 3 of the shear cube, 60 states: 90 MB of element matrices per group of all states)
-CHUNK_POINTS = 5_000
+#: this many points, so the point tangents and element matrices of all K states never exist at once (shear
+#: cube N = 3, 648 points per state: one state per group, 1.5 MB of element matrices; with 5,000 points per
+#: group the full-space fit's peak was 20 MB higher, at the same speed)
+CHUNK_POINTS = 1_000
 
 #: Levi-Civita symbol eps[i, k, j]
 _LEVI_CIVITA = np.zeros((3, 3, 3))
@@ -139,7 +140,6 @@ class StateBatch:
         self._all_controls = control_index == list(range(len(names)))
 
         # per-point geometry of all states
-        self._dN = np.ascontiguousarray(np.broadcast_to(cq.dN, (K, nc, nq, 10, 3)).reshape(K * nc, nq, 10, 3))
         self._dN_rows = np.ascontiguousarray(cq.dN.transpose(0, 2, 1, 3).reshape(nc, 10, nq * 3))  # [c, a, (q, J)]
         self._dx = np.ascontiguousarray(np.tile(cq.dx, (K, 1)))
         self._fib = np.ascontiguousarray(np.tile(pb.fibres, (K, 1)))
@@ -300,8 +300,8 @@ class StateBatch:
     @staticmethod
     def _csr_coordinates(asm: SparseAssembler) -> tuple[np.ndarray, np.ndarray]:
         indptr = np.asarray(asm.indptr, np.int64)
-        rows = np.repeat(np.arange(indptr.size - 1), np.diff(indptr))
-        return rows, np.asarray(asm.indices, np.int64)
+        rows = np.repeat(np.arange(indptr.size - 1, dtype=np.int32), np.diff(indptr))
+        return rows, np.asarray(asm.indices, np.int32)
 
     def _global_columns(self, local, state):
         """Batch column of local column ``local`` (kept [free w, m] numbering) of ``state``."""
@@ -341,8 +341,8 @@ class StateBatch:
     def _key(self, W, M) -> bytes:
         return W.tobytes() + M.tobytes()
 
-    def _evaluate(self, W, M, need: str) -> dict:
-        """Point states at (W, M), and with ``need="stress"`` the stresses, cached for the last point."""
+    def _evaluate(self, W, M) -> dict:
+        """Point states at (W, M), cached for the last point (with the residuals once computed)."""
         W = np.ascontiguousarray(W, float).reshape(self.K, self.n_dofs)
         M = np.ascontiguousarray(M, float).reshape(self.K, self.n_m)
         key = self._key(W, M)
@@ -350,12 +350,7 @@ class StateBatch:
             self._cache_key = key
             F, pq, fields = self._points(W, M)
             self._cache = {"W": W, "M": M, "F": F, "p": pq, "fields": fields}
-        c = self._cache
-        kern = self.problem.kernels
-        if need == "stress" and "P" not in c:
-            c["P"], c["Jm1"], c["cof"] = kern.stress(c["F"], c["p"], self._fib, c["fields"])
-            self.stats["kernel_points"] += c["F"].shape[0]
-        return c
+        return self._cache
 
     def _state_groups(self) -> list[range]:
         """The states in groups of about ``CHUNK_POINTS`` quadrature points (at least one state each)."""
@@ -369,14 +364,24 @@ class StateBatch:
         return (c["F"][pts], c["p"][pts], self._fib[pts], c["fields"][pts]), \
             slice(group.start * self.nc, group.stop * self.nc)
 
+    def _cell_gradients(self, group: range) -> np.ndarray:
+        """The shape-function gradients of the cells of the states in ``group`` (one mesh's, repeated)."""
+        dN = self.problem.cq.dN
+        return dN if len(group) == 1 else np.tile(dN, (len(group), 1, 1, 1))
+
     # ------------------------------------------------------------------ values
     def residuals(self, W, M) -> np.ndarray:
         """Full residuals R(w_k, m_k), (K, n_dofs)."""
-        c = self._evaluate(W, M, "stress")
+        c = self._evaluate(W, M)
         if "R" in c:
             return c["R"]
         K, nc, n_dofs = self.K, self.nc, self.n_dofs
-        Re = np.hstack([forms.residual_u(self._dN, self._dx, c["P"]), forms.residual_p(self._dx, self._N1, c["Jm1"])])
+        P, Jm1, _ = self.problem.kernels.stress(c["F"], c["p"], self._fib, c["fields"])
+        self.stats["kernel_points"] += c["F"].shape[0]
+        Pw = P.reshape(K, nc, self.nq, 3, 3) * self.problem.cq.dx[None, :, :, None, None]
+        del P
+        Re_u = np.einsum("cqaj,kcqij->kcai", self.problem.cq.dN, Pw, optimize=True).reshape(K * nc, 30)
+        Re = np.hstack([Re_u, forms.residual_p(self._dx, self._N1, Jm1)])
         R = np.stack([np.bincount(self._cd.ravel(), Re[k * nc:(k + 1) * nc].ravel(), n_dofs) for k in range(K)])
         Wm = c["W"]
         u = Wm[:, :self.n_u].reshape(K, -1, 3)
@@ -435,7 +440,7 @@ class StateBatch:
 
     def functional_jacobian(self, W, M) -> np.ndarray:
         """The values of the functionals' entries: the rest of :meth:`jacobian` (cached for the last point)."""
-        c = self._evaluate(W, M, "points")
+        c = self._evaluate(W, M)
         if "J_fun" not in c:
             self._jacobian(W, M)
         return c["J_fun"]
@@ -443,7 +448,7 @@ class StateBatch:
     def _jacobian(self, W, M, out: np.ndarray | None = None) -> np.ndarray:
         """The free rows' Jacobian values (into ``out`` if given), computed group of states by group
         (``_state_groups``); the functionals' values go to the cache."""
-        c = self._evaluate(W, M, "points")
+        c = self._evaluate(W, M)
         kern = self.problem.kernels
         per = self._jac_asm.nnz
         eq = np.empty(self.n_eq_entries) if out is None else out
@@ -460,7 +465,7 @@ class StateBatch:
             if not self._all_controls:
                 dPdm = dPdm[..., self._control_columns]
             self.stats["kernel_points"] += 2 * points[0].shape[0]
-            Ke = forms.tangent_blocks(self._dN[cells], self._dx[cells], self._N1, A, cof)  # (n*nc, 34, 34)
+            Ke = forms.tangent_blocks(self._cell_gradients(group), self._dx[cells], self._N1, A, cof)  # (n*nc, 34, 34)
             del A
             Km = self._control_rows(dPdm, len(group))  # (n*nc, 30, n_loc)
             facet_K = []
@@ -523,7 +528,7 @@ class StateBatch:
     def hessian_parts(self, W, M, Lam):
         """(offset, values): :meth:`hessian` state by state, computed group of states by group
         (``_state_groups``), so that a caller can scatter each state's values without the whole array."""
-        c = self._evaluate(W, M, "points")
+        c = self._evaluate(W, M)
         K, nc, npt = self.K, self.nc, self.nc * self.nq
         Lam = np.asarray(Lam, float).reshape(K, self.n_dofs)
         lam_u = Lam[:, :self.n_u].reshape(K, -1, 3)
@@ -536,7 +541,7 @@ class StateBatch:
             pts = slice(group.start * npt, group.stop * npt)
             HFF, HFp, HFm, Hmm = self.problem.kernels.lagrangian_hessian(*points, G[pts], mu[pts])
             self.stats["kernel_points"] += points[0].shape[0]
-            He = forms.tangent_blocks(self._dN[cells], self._dx[cells], self._N1, HFF, HFp)  # (n*nc, 34, 34)
+            He = forms.tangent_blocks(self._cell_gradients(group), self._dx[cells], self._N1, HFF, HFp)
             del HFF
             if not self._all_controls:
                 HFm, Hmm = HFm[..., ctrl], Hmm[:, ctrl][:, :, ctrl]
