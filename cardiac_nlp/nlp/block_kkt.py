@@ -271,7 +271,8 @@ class _JacobianFactor:
         if self.symmetric:
             self.mirror_a = self.core_a.subset(pattern.mirror, shared)
             self.upper_a = self.core_a.subset(pattern.upper, shared)
-        self.dense = {name: (flat, pos[entries], shape) for name, (flat, entries, shape) in pattern.dense.items()}
+        self.dense = {name: (flat, _Positions(pos[entries], shared), shape)
+                      for name, (flat, entries, shape) in pattern.dense.items()}
         self.solver: _FactorSlot | None = None
 
     def _dense(self, a, name) -> np.ndarray:
@@ -306,8 +307,8 @@ class _JacobianFactor:
         self.JRC = sp.csr_matrix(self._dense(a, "RC"))  # the force output's row: the rest are copy rows
         nr = len(self.rr)
         both = self._core(np.hstack([self.JCR, g[self.rc].reshape(len(self.rc), -1)]), values)
-        self.W = both[:, :nr]
-        Z = self._dense(a, "RR") - self.JRC @ self.W
+        self.W = _LiveColumns(both[:, :nr])
+        Z = self._dense(a, "RR") - self.JRC @ both[:, :nr]
         self.Z = scipy.linalg.lu_factor(Z, check_finite=False)
         d = np.abs(np.diag(self.Z[0]))
         if d.min() <= 1e-14 * max(d.max(), 1e-300):
@@ -343,6 +344,15 @@ class _JacobianFactor:
         """x with J x = g (g by constraint, x by variable; vectors or columns); ``v``: :meth:`values`."""
         return self._combine(g, self._core(g[self.rc], v))
 
+    def on_rest_rows(self, g: np.ndarray) -> bool:
+        """Whether ``g`` is zero on the core's rows (the parameter copies' link rows against the controls):
+        J^{-1} g is then :meth:`solve_rest`, without a core solve."""
+        return bool(len(self.rr)) and not np.any(g[self.rc])
+
+    def solve_rest(self, g: np.ndarray) -> np.ndarray:
+        """x with J x = g for ``g`` zero on the core's rows, from the rest's Schur complement alone."""
+        return self._combine(g, np.zeros((len(self.rc),) + g.shape[1:]))
+
     def solve_transpose(self, f: np.ndarray, v: np.ndarray) -> np.ndarray:
         """y with J^T y = f (f by variable, y by constraint); ``v``: :meth:`values`."""
         y = np.empty_like(f)
@@ -353,13 +363,29 @@ class _JacobianFactor:
         if self.Wt is None:
             nr = len(self.rr)
             both = self._core(np.hstack([self.JRC.T.toarray(), fc.reshape(len(self.cc), -1)]), v, transpose=True)
-            self.Wt, u = both[:, :nr], both[:, nr:].reshape(fc.shape)
+            self.Wt, u = _LiveColumns(both[:, :nr]), both[:, nr:].reshape(fc.shape)
         else:
             u = self._core(fc, v, transpose=True)
         yr = scipy.linalg.lu_solve(self.Z, f[self.cr] - self.JCR.T @ u, trans=1, check_finite=False)
         y[self.rr] = yr
         y[self.rc] = u - self.Wt @ yr
         return y
+
+
+class _LiveColumns:
+    """A dense matrix kept by its nonzero columns (``M @ x``): J_CC^{-1} J_CR and J_CC^{-T} J_RC^T, whose
+    columns of rest entries not coupled to the core -- the copies' link rows, the output's own column -- are
+    zero."""
+
+    __slots__ = ("shape", "live", "columns")
+
+    def __init__(self, M: np.ndarray):
+        self.shape = M.shape
+        self.live = np.flatnonzero(np.any(M != 0.0, axis=0))
+        self.columns = np.ascontiguousarray(M[:, self.live])
+
+    def __matmul__(self, x: np.ndarray) -> np.ndarray:
+        return self.columns @ x[self.live]
 
 
 class _StateBlock:
@@ -384,18 +410,29 @@ class _StateBlock:
         self.H_diagonal_pos = self.H_pos.subset(self.H_diagonal, shared)
         self.Hm_entries, self.Jm_entries = _coupling(*Hm, (nv, n_global)), _coupling(*Jm, (len(con_nodes), n_global))
         self.n_global = n_global
-        self.X = self.Y = None  # B_k^{-1} C_k, variable and constraint halves
+        # B_k^{-1} C_k, variable and constraint halves; X is not kept when J_km lies on the rest rows (with
+        # parameter copies: their links), as X z = J^{-1} (J_km z) then costs no core solve
+        self.X = self.Y = None
+        self.schur = None  # C_k^T B_k^{-1} C_k
 
     def factorize(self, a: np.ndarray) -> bool:
         self.Hm, self.Jm = _sparse_from(a, self.Hm_entries), _sparse_from(a, self.Jm_entries)
-        X = self.J.factorize(a, self.Jm.toarray())
+        Jm = self.Jm.toarray()
+        X = self.J.factorize(a, Jm)
         if X is None:
             return False
         self.H_diagonal_values = np.zeros(len(self.var_nodes))
         self.H_diagonal_values[self.H_diagonal_rows] = self.H_diagonal_pos.take(a)
         if self.n_global:
-            self.X, self.Y = X, self.J.solve_transpose(self.Hm.toarray() - self._hessian_times(X, a), self.J.values(a))
+            self.Y = self.J.solve_transpose(self.Hm.toarray() - self._hessian_times(X, a), self.J.values(a))
+            self.schur = self.Hm.T @ X + self.Jm.T @ self.Y
+            self.X = None if self.J.on_rest_rows(Jm) else X
         return True
+
+    def coupling_solution(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(X z, Y z): B_k^{-1} C_k z."""
+        x = self.X @ z if self.X is not None else self.J.solve_rest(self.Jm @ z)
+        return x, self.Y @ z
 
     def _hessian_times(self, x: np.ndarray, a: np.ndarray) -> np.ndarray:
         """H_k x from the upper triangle U: U x + U^T x - diag(U) x."""
@@ -416,7 +453,7 @@ class _StateBlock:
         return x, y
 
     def schur_part(self) -> np.ndarray:
-        return self.Hm.T @ self.X + self.Jm.T @ self.Y
+        return self.schur
 
 
 class _System:
@@ -658,8 +695,9 @@ class _System:
         out[self.global_nodes] = z
         for blk, (x, y) in zip(self.blocks, parts):
             if g:
-                x -= blk.X @ z
-                y -= blk.Y @ z
+                dx, dy = blk.coupling_solution(z)
+                x -= dx
+                y -= dy
             out[blk.var_nodes] = x
             out[blk.con_nodes] = y
         return out
@@ -747,17 +785,16 @@ class _Positions:
     #: more runs than this: one run from the first position (nothing shared when the layouts differ)
     MAX_RUNS = 64
 
-    def __init__(self, pos: np.ndarray, shared: dict, starts: np.ndarray | None = None):
-        if starts is None:
-            ordered = np.sort(pos)
-            starts = ordered[np.concatenate([[0], np.flatnonzero(np.diff(ordered) != 1) + 1])] if len(pos) else \
-                np.zeros(1, np.int64)
-            if len(starts) > self.MAX_RUNS:
-                starts = starts[:1]
+    def __init__(self, pos: np.ndarray, shared: dict):
+        ordered = np.sort(pos)
+        starts = ordered[np.concatenate([[0], np.flatnonzero(np.diff(ordered) != 1) + 1])] if len(pos) else \
+            np.zeros(1, np.int64)
+        if len(starts) > self.MAX_RUNS:
+            starts = starts[:1]
         self.starts = np.asarray(starts, np.int64)
-        run = np.searchsorted(self.starts, pos, side="right") - 1
+        run = np.searchsorted(self.starts, pos, side="right") - 1  # every position is at or after starts[0]
         self.run = _shared(run, shared) if len(self.starts) > 1 else None
-        self.offset = _shared(pos - self.starts[np.maximum(run, 0)], shared)
+        self.offset = _shared(pos - self.starts[run], shared)
 
     def subset(self, index: np.ndarray, shared: dict) -> "_Positions":
         """The positions of the entries ``index`` of these."""
@@ -774,10 +811,11 @@ class _Positions:
         return a[self.starts[self.run] + self.offset]
 
 
-def _scatter_dense(a: np.ndarray, flat: np.ndarray, pos: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
-    """The dense matrix of ``shape`` with a[pos] at the row-major flat indices ``flat``, zeros elsewhere."""
+def _scatter_dense(a: np.ndarray, flat: np.ndarray, pos: "_Positions", shape: tuple[int, int]) -> np.ndarray:
+    """The dense matrix of ``shape`` with the values at ``pos`` at the row-major flat indices ``flat``, zeros
+    elsewhere."""
     out = np.zeros(shape[0] * shape[1])
-    out[flat] = a[pos]
+    out[flat] = pos.take(a)
     return out.reshape(shape)
 
 
