@@ -68,12 +68,13 @@ class SparseAssembler:
         return np.zeros(self.nnz)
 
     def add_block(self, data: np.ndarray, block: int, element_matrices: np.ndarray) -> None:
-        """data += the scatter of one block's element matrices (ne, nr, nc) (in place)."""
+        """data += the scatter of one block's element matrices (ne, nr, nc) (in place); ``data`` may be the
+        leading part of the pattern's data that holds the block's entries (e.g. its first rows')."""
         pos = self.block_positions[block]
         vals = np.asarray(element_matrices, float)
         if not native.scatter_add(data, pos, vals):
             keep = pos.reshape(-1) >= 0
-            data += np.bincount(pos.reshape(-1)[keep], weights=vals.reshape(-1)[keep], minlength=self.nnz)
+            data += np.bincount(pos.reshape(-1)[keep], weights=vals.reshape(-1)[keep], minlength=data.size)
 
     def csr(self, data: np.ndarray) -> sp.csr_matrix:
         """The CSR matrix with this pattern and ``data`` (shares the pattern arrays; do not modify them)."""

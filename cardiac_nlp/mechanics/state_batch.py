@@ -142,12 +142,14 @@ class StateBatch:
         # per-point geometry of all states
         self._dN_rows = np.ascontiguousarray(cq.dN.transpose(0, 2, 1, 3).reshape(nc, 10, nq * 3))  # [c, a, (q, J)]
         self._dx = np.ascontiguousarray(np.tile(cq.dx, (K, 1)))
-        self._fib = np.ascontiguousarray(np.tile(pb.fibres, (K, 1)))
         self._N1 = cq.N1
         self._cell_nodes = space.p2.cell_nodes
         self._cells = pb.mesh.cells
         self._cd = space.cell_dofs
-        self._fixed_fields = np.stack([pb.fields_at_points(i) for i in self.inputs])  # (K, nc*nq, n_fields)
+        # the non-control fields at the points, (K, nc*nq, n_fields), or (1, ...) when the states share them
+        fixed = [pb.fields_at_points(i) for i in self.inputs]
+        same = all(f is fixed[0] or np.array_equal(f, fixed[0]) for f in fixed)
+        self._fixed_fields = np.stack(fixed[:1] if same else fixed)
         self._body = None
         if pb.body_force is not None:
             Re = -np.einsum("cq,qa,cqi->cai", cq.dx, cq.N2, pb.body_force).reshape(nc, 30)
@@ -200,18 +202,19 @@ class StateBatch:
         free_mask = self.problem.free_mask
         col_keep = np.concatenate([free_mask, np.ones(n_m, bool)])
         square, (mrow, mcol) = self._single_state_blocks()
-        # Jacobian of one state: free rows x [free w, m]
-        jac_blocks = square + [(mrow, mcol)]
-        self._jac_asm = SparseAssembler([b[0] for b in jac_blocks], [b[1] for b in jac_blocks],
-                                        (n_dofs, n_dofs + n_m), free_mask, col_keep)
-        r1, c1 = self._csr_coordinates(self._jac_asm)
-        # Hessian of one state: symmetric over [free w, m] (w-w cells and pressure facets, w-m, m-w, m-m)
-        hess_blocks = [(self._cd, self._cd)] + [(f.dofs, f.dofs) for f in self._pressure]
+        # one pattern for both matrices of a state, symmetric over [free w, m]: the Hessian's (w-w cells and
+        # facets, w-m, m-w, m-m); its first n_free rows are the Jacobian's (free rows x [free w, m]: no
+        # block adds a w-row entry the others lack), whose values are the first ``_jac_nnz`` of its data
         mm_rows = self.n_dofs + self._m_local
-        hess_blocks += [(mrow, mcol), (mcol, mrow), (mm_rows, mm_rows)]
-        self._hess_asm = SparseAssembler([b[0] for b in hess_blocks], [b[1] for b in hess_blocks],
-                                         (n_dofs + n_m,) * 2, col_keep, col_keep)
-        hr, hc = self._csr_coordinates(self._hess_asm)
+        blocks = square + [(mrow, mcol), (mcol, mrow), (mm_rows, mm_rows)]
+        self._asm = SparseAssembler([b[0] for b in blocks], [b[1] for b in blocks], (n_dofs + n_m,) * 2,
+                                    col_keep, col_keep)
+        n_sq = len(square)
+        self._jac_blocks = list(range(n_sq + 1))  # cells, facets, w-m
+        self._hess_blocks = [0] + [1 + i for i in range(len(self._pressure))] + [n_sq, n_sq + 1, n_sq + 2]
+        hr, hc = self._csr_coordinates(self._asm)
+        self._jac_nnz = int(self._asm.indptr[self.n_free])
+        r1, c1 = hr[:self._jac_nnz], hc[:self._jac_nnz]
         self._hess_lower = hr >= hc
         hr, hc = hr[self._hess_lower], hc[self._hess_lower]
 
@@ -286,14 +289,16 @@ class StateBatch:
                 compact_index(np.minimum(hrows, hcols), self.n_columns))
 
     @staticmethod
-    def _assemble(asm: SparseAssembler, element_matrices: list, out: np.ndarray | None = None) -> np.ndarray:
-        """Values of ``asm``'s fixed pattern (CSR order) from element matrices (one per block of ``asm``),
-        without building a matrix; into ``out`` if given."""
+    def _assemble(asm: SparseAssembler, element_matrices: list, out: np.ndarray | None = None,
+                  blocks: Sequence[int] | None = None, size: int | None = None) -> np.ndarray:
+        """Values of ``asm``'s fixed pattern (CSR order) from element matrices (one per block of ``asm``, or
+        per block of ``blocks``), without building a matrix; into ``out`` if given.  ``size``: the leading
+        part of the pattern's data the blocks' entries lie in (the Jacobian's rows)."""
         if out is None:
-            out = np.zeros(asm.nnz)
+            out = np.zeros(asm.nnz if size is None else size)
         else:
             out[:] = 0.0
-        for block, matrices in enumerate(element_matrices):
+        for block, matrices in zip(range(len(element_matrices)) if blocks is None else blocks, element_matrices):
             asm.add_block(out, block, matrices)
         return out
 
@@ -325,31 +330,36 @@ class StateBatch:
         """Point values of P1 fields (K, n_vertices) -> (K*nc*nq,)."""
         return np.matmul(vertex_values[:, self._cells], self._N1.T).reshape(-1)
 
-    def _points(self, W, M):
-        K, nc, nq = self.K, self.nc, self.nq
+    def _points(self, W, M, states: range) -> tuple:
+        """(F, p, fibres, fields) at the points of ``states`` (computed on each call, not kept)."""
+        W, M = W[states.start:states.stop], M[states.start:states.stop]
+        K, nc, nq = len(states), self.nc, self.nq
         F = self._gradients(W[:, :self.n_u].reshape(K, -1, 3)) + np.eye(3)
         pq = self._p1_points(W[:, self.n_u:])
-        fields = self._fixed_fields.copy()
+        fixed = self._fixed_fields
+        fields = (np.repeat(fixed, K, axis=0) if len(fixed) == 1
+                  else fixed[states.start:states.stop].copy())
+        fib = self.problem.fibres
+        fibres = fib if K == 1 else np.tile(fib, (K,) + (1,) * (fib.ndim - 1))
         for f in self.fields:
             v = M[:, f.offset:f.offset + f.size]
             if f.size == 1:
                 fields[:, :, f.index] = v
             else:
                 fields[:, :, f.index] = self._p1_points(v).reshape(K, nc * nq)
-        return F, pq, fields.reshape(K * nc * nq, -1)
+        return F, pq, fibres, fields.reshape(K * nc * nq, -1)
 
     def _key(self, W, M) -> bytes:
         return W.tobytes() + M.tobytes()
 
     def _evaluate(self, W, M) -> dict:
-        """Point states at (W, M), cached for the last point (with the residuals once computed)."""
+        """The point (W, M), cached for the last point with the residuals once computed."""
         W = np.ascontiguousarray(W, float).reshape(self.K, self.n_dofs)
         M = np.ascontiguousarray(M, float).reshape(self.K, self.n_m)
         key = self._key(W, M)
         if key != self._cache_key:
             self._cache_key = key
-            F, pq, fields = self._points(W, M)
-            self._cache = {"W": W, "M": M, "F": F, "p": pq, "fields": fields}
+            self._cache = {"W": W, "M": M}
         return self._cache
 
     def _state_groups(self) -> list[range]:
@@ -359,10 +369,7 @@ class StateBatch:
 
     def _group_points(self, c: dict, group: range) -> tuple:
         """(F, p, fibres, fields) at the points of the states in ``group``, and their cells' slice."""
-        npt = self.nc * self.nq
-        pts = slice(group.start * npt, group.stop * npt)
-        return (c["F"][pts], c["p"][pts], self._fib[pts], c["fields"][pts]), \
-            slice(group.start * self.nc, group.stop * self.nc)
+        return self._points(c["W"], c["M"], group), slice(group.start * self.nc, group.stop * self.nc)
 
     def _cell_gradients(self, group: range) -> np.ndarray:
         """The shape-function gradients of the cells of the states in ``group`` (one mesh's, repeated)."""
@@ -376,8 +383,10 @@ class StateBatch:
         if "R" in c:
             return c["R"]
         K, nc, n_dofs = self.K, self.nc, self.n_dofs
-        P, Jm1, _ = self.problem.kernels.stress(c["F"], c["p"], self._fib, c["fields"])
-        self.stats["kernel_points"] += c["F"].shape[0]
+        points = self._points(c["W"], c["M"], range(K))
+        P, Jm1, _ = self.problem.kernels.stress(*points)
+        self.stats["kernel_points"] += points[0].shape[0]
+        del points
         Pw = P.reshape(K, nc, self.nq, 3, 3) * self.problem.cq.dx[None, :, :, None, None]
         del P
         Re_u = np.einsum("cqaj,kcqij->kcai", self.problem.cq.dN, Pw, optimize=True).reshape(K * nc, 30)
@@ -450,7 +459,7 @@ class StateBatch:
         (``_state_groups``); the functionals' values go to the cache."""
         c = self._evaluate(W, M)
         kern = self.problem.kernels
-        per = self._jac_asm.nnz
+        per = self._jac_nnz
         eq = np.empty(self.n_eq_entries) if out is None else out
         if eq.shape != (self.n_eq_entries,):
             raise ValueError(f"{eq.shape} buffer for {self.n_eq_entries} Jacobian entries")
@@ -477,8 +486,8 @@ class StateBatch:
                 facet_K.append(f.mass[None] * f.values[group.start:group.stop, None, None, None])
             for i, k in enumerate(group):
                 s = slice(i * nc, (i + 1) * nc)
-                self._assemble(self._jac_asm, [Ke[s]] + [fk[i] for fk in facet_K] + [Km[s]],
-                               out=eq[k * per:(k + 1) * per])
+                self._assemble(self._asm, [Ke[s]] + [fk[i] for fk in facet_K] + [Km[s]],
+                               out=eq[k * per:(k + 1) * per], blocks=self._jac_blocks, size=per)
             for o, functional in enumerate(self._functionals):
                 if functional[0] in group:
                     functional_entries[o] = self._functional_entries(functional, group, Ke, Km, facet_K)
@@ -555,7 +564,7 @@ class StateBatch:
             for i, k in enumerate(group):
                 s = slice(i * nc, (i + 1) * nc)
                 blocks = [He[s]] + [fh[i] for fh in facet_H] + [Hum[s], Hum[s].transpose(0, 2, 1), Hmm_e[s]]
-                yield k * per, self._assemble(self._hess_asm, blocks)[self._hess_lower]
+                yield k * per, self._assemble(self._asm, blocks, blocks=self._hess_blocks)[self._hess_lower]
         self.stats["hessians"] += 1
 
     def _control_block(self, Hmm, K: int) -> np.ndarray:
