@@ -51,7 +51,7 @@ def test_compiled_assembly_equals_the_numpy_forms(label):
     np.testing.assert_allclose(R, scatter_vector(pb.space.cell_dofs, Re, pb.space.n_dofs), atol=1e-12)
     # tangent: compiled scatter into the fixed pattern == numpy element blocks + bincount
     Ke = forms.tangent_blocks_numpy(cq.dN, cq.dx, cq.N1, A, cof)
-    asm = pb._assembler
+    asm = pb._tangent_assembler()
     data = asm.new_data()
     assert native.tangent_into(data, asm.block_positions[0], cq.dN, cq.dx, cq.N1, A, cof)
     pos = asm.block_positions[0].reshape(-1)

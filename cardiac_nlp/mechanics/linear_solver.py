@@ -350,6 +350,12 @@ class PardisoFactorization(Factorization):
         self._h = h
         self._gen = h.factorize(A)
 
+    @classmethod
+    def release_handles(cls) -> None:
+        """Forget the shared handles (their analyses and factors go with the last factorisation that uses
+        them): for a caller done with Newton solves for a while, e.g. the full space before IPOPT starts."""
+        cls._handles.clear()
+
     @property
     def current(self) -> bool:
         return self._h.generation == self._gen

@@ -115,7 +115,7 @@ class Linearization:
                 raise ValueError("this evaluation has no point tangents (evaluate with tangent=True)")
             pb = self.problem
             pb.counters["tangent"] += 1
-            self._K = pb._tangent_matrix(pb._assembler, self._A, self._cof, self._facet_K)
+            self._K = pb._tangent_matrix(pb._tangent_assembler(), self._A, self._cof, self._facet_K)
         return self._K
 
     def tangent_full(self) -> sp.csr_matrix:
@@ -217,9 +217,9 @@ class MechanicsProblem:
             b = np.asarray(body_force(self.cq.points.reshape(-1, 3)), float).reshape(self.cq.dx.shape + (3,))
             self.body_force = b
 
-        # one pattern for cells and all boundary-facet blocks (in the order of self._facet_sets)
-        blocks = [self.space.cell_dofs] + [fs.dofs for fs in self._facet_sets.values()]
-        self._assembler = SparseAssembler(blocks, blocks, (self.space.n_dofs,) * 2, self.free_mask, self.free_mask)
+        # the tangent's patterns: one for cells and all boundary-facet blocks (in the order of
+        # self._facet_sets), on the free dofs and on all dofs, built on first use
+        self._assembler: SparseAssembler | None = None
         self._full_assembler: SparseAssembler | None = None
         self._fields_cache = None
         #: residual evaluations and tangent-matrix assemblies so far
@@ -351,6 +351,18 @@ class MechanicsProblem:
         for k, key in enumerate(self._facet_sets):
             assembler.add_block(data, k + 1, facet_K[key])
         return assembler.csr(data)
+
+    def _tangent_assembler(self) -> SparseAssembler:
+        if self._assembler is None:
+            blocks = [self.space.cell_dofs] + [fs.dofs for fs in self._facet_sets.values()]
+            self._assembler = SparseAssembler(blocks, blocks, (self.space.n_dofs,) * 2, self.free_mask,
+                                              self.free_mask)
+        return self._assembler
+
+    def release_tangent_patterns(self) -> None:
+        """Drop the tangent's assembly patterns (rebuilt by the next tangent): for a caller that assembles
+        no tangent for a while, e.g. the full space while IPOPT runs (shear cube N = 3: 0.9 MB per mode)."""
+        self._assembler = self._full_assembler = None
 
     def _full_tangent_assembler(self) -> SparseAssembler:
         if self._full_assembler is None:

@@ -42,6 +42,7 @@ import pyomo.environ as pyo
 from pyomo.common.gc_manager import PauseGC
 
 from ..errors import InputError
+from ..mechanics.linear_solver import PardisoFactorization
 from ..mechanics.problem import MechanicsProblem
 from .controls import Controls
 from .greybox_states import StateBlock, StateBuilder
@@ -202,6 +203,7 @@ def solve_full_space(nlp: FullSpaceNLP, *, hessian: str = "exact", options: Mapp
     merged.update(options or {})
     reused = nlp.bridge is not None
     target = nlp.bridge if reused else nlp.model
+    _release_forward_memory(nlp)
     raw_warm = warm_start.raw if warm_start is not None else None
     with PauseGC():  # loading ~1e5 primal values and duals into Pyomo is GC-bound otherwise
         res = solve_pyomo(target, merged, hessian=hessian, tee=tee, max_iter=max_iter, history=history,
@@ -233,6 +235,14 @@ def solve_full_space(nlp: FullSpaceNLP, *, hessian: str = "exact", options: Mapp
                      active_bounds=controls.active_bounds(m), history=res.history, space="full",
                      optimizer="ipopt-full-space", report=nlp.report(nlp) if nlp.report else {},
                      counts=counts, settings={"hessian": hessian, "ipopt_options": merged}, nlp=nlp, raw=res)
+
+
+def _release_forward_memory(nlp: FullSpaceNLP) -> None:
+    """Give back what the forward solves of the start keep for their next Newton step (the tangents'
+    assembly patterns, the shared PARDISO handles): nothing forward is factorised while IPOPT runs."""
+    for problem in {id(st.builder.problem): st.builder.problem for st in nlp.states}.values():
+        problem.release_tangent_patterns()
+    PardisoFactorization.release_handles()
 
 
 __all__ = ["StateBuilder", "StateBlock", "LiftedStateBuilder", "LiftedStateBlock", "state_builder", "FORMULATIONS",
