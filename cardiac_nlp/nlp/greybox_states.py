@@ -307,7 +307,8 @@ class EquilibriumGreyBox(ExternalGreyBoxModel):
         return list(range(self.n_in))
 
     def equality_constraint_names(self):
-        return list(range(self.batch.K * self.batch.n_free))
+        # a range, not a list: Pyomo keeps the names, and a list of them is 1.8 MB at N = 3 of the shear cube
+        return range(self.batch.K * self.batch.n_free)
 
     def output_names(self):
         return list(range(len(self.outputs)))
