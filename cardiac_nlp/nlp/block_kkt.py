@@ -303,10 +303,11 @@ class _JacobianFactor:
         self.Wt = None
         if not len(self.rr):
             return self.solve(g, values)
-        self.JCR = self._dense(a, "CR")
+        JCR = self._dense(a, "CR")  # rebuilt from ``a`` where a solve needs it (not kept)
         self.JRC = sp.csr_matrix(self._dense(a, "RC"))  # the force output's row: the rest are copy rows
         nr = len(self.rr)
-        both = self._core(np.hstack([self.JCR, g[self.rc].reshape(len(self.rc), -1)]), values)
+        both = self._core(np.hstack([JCR, g[self.rc].reshape(len(self.rc), -1)]), values)
+        del JCR
         self.W = _LiveColumns(both[:, :nr])
         Z = self._dense(a, "RR") - self.JRC @ both[:, :nr]
         self.Z = scipy.linalg.lu_factor(Z, check_finite=False)
@@ -353,8 +354,8 @@ class _JacobianFactor:
         """x with J x = g for ``g`` zero on the core's rows, from the rest's Schur complement alone."""
         return self._combine(g, np.zeros((len(self.rc),) + g.shape[1:]))
 
-    def solve_transpose(self, f: np.ndarray, v: np.ndarray) -> np.ndarray:
-        """y with J^T y = f (f by variable, y by constraint); ``v``: :meth:`values`."""
+    def solve_transpose(self, f: np.ndarray, v: np.ndarray, a: np.ndarray) -> np.ndarray:
+        """y with J^T y = f (f by variable, y by constraint); ``v``: :meth:`values` of IPOPT's ``a``."""
         y = np.empty_like(f)
         if not len(self.rr):
             y[self.rc] = self._core(f[self.cc], v, transpose=True)
@@ -366,7 +367,7 @@ class _JacobianFactor:
             self.Wt, u = _LiveColumns(both[:, :nr]), both[:, nr:].reshape(fc.shape)
         else:
             u = self._core(fc, v, transpose=True)
-        yr = scipy.linalg.lu_solve(self.Z, f[self.cr] - self.JCR.T @ u, trans=1, check_finite=False)
+        yr = scipy.linalg.lu_solve(self.Z, f[self.cr] - self._dense(a, "CR").T @ u, trans=1, check_finite=False)
         y[self.rr] = yr
         y[self.rc] = u - self.Wt @ yr
         return y
@@ -424,7 +425,7 @@ class _StateBlock:
         self.H_diagonal_values = np.zeros(len(self.var_nodes))
         self.H_diagonal_values[self.H_diagonal_rows] = self.H_diagonal_pos.take(a)
         if self.n_global:
-            self.Y = self.J.solve_transpose(self.Hm.toarray() - self._hessian_times(X, a), self.J.values(a))
+            self.Y = self.J.solve_transpose(self.Hm.toarray() - self._hessian_times(X, a), self.J.values(a), a)
             self.schur = self.Hm.T @ X + self.Jm.T @ self.Y
             self.X = None if self.J.on_rest_rows(Jm) else X
         return True
@@ -449,7 +450,7 @@ class _StateBlock:
         """B_k^{-1} (f, g) with d_c = 0: J x = g, J^T y = f - H x."""
         v = self.J.values(a)
         x = self.J.solve(g, v)
-        y = self.J.solve_transpose(f - self._hessian_times(x, a), v)
+        y = self.J.solve_transpose(f - self._hessian_times(x, a), v, a)
         return x, y
 
     def schur_part(self) -> np.ndarray:
@@ -576,7 +577,7 @@ class _System:
         starts = np.searchsorted(key[order], np.arange(2 * n_blocks))
         loc = np.full(n, -1, np.int32)
         loc[order] = np.arange(len(order)) - starts[key[order]]
-        groups = np.split(order, starts[1:])
+        groups = np.split(order.astype(np.int32), starts[1:])
         var_nodes, con_nodes = groups[0::2], groups[1::2]
         del key, order, starts, groups
 
@@ -870,10 +871,13 @@ class BlockEliminationKKT:
 
     def ipopt_options(self) -> dict[str, str | int]:
         """IPOPT's options for this solver: the library as IPOPT's MA27, no scaling of the linear system (the
-        default would load MC19 from the same library) and no forced iterative-refinement solve (the block
-        solves are direct; IPOPT still refines when a residual asks for it)."""
+        default would load MC19 from the same library), no forced iterative-refinement solve (the block
+        solves are direct; IPOPT still refines when a residual asks for it), and no gradient-based scaling
+        of the NLP: it scales the constraint rows whose gradient exceeds 100 but not the columns, so a state's
+        symmetric tangent reaches the solver non-symmetric and takes an LU instead of an LDL^T (shear cube
+        N = 3: 6 of 60 states, 11 MB more at the peak; the same iterates otherwise)."""
         return {"linear_solver": "ma27", "hsllib": str(entry_library()), "linear_system_scaling": "none",
-                "min_refinement_steps": 0}
+                "min_refinement_steps": 0, "nlp_scaling_method": "none"}
 
     def _reset_counts(self) -> None:
         self.counts.clear()  # in place: the systems hold this dictionary
