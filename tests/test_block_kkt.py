@@ -58,6 +58,13 @@ def _kkt(seed=0, states=3, dofs=7, controls=2, symmetric_core=True, delta_c=0.0,
     A[np.ix_(glob, glob)] = D @ D.T + 5.0 * np.eye(controls)
     mask[np.ix_(glob, glob)] = True
     A[n_x:, n_x:] = -delta_c * np.eye(n_c)
+    return (A,) + _triplets(A, mask, n_x, rng) + (n_x, glob)
+
+
+def _triplets(A, mask, n_x, rng):
+    """IPOPT's MA27 triplets of A on ``mask``: (irn, jcn, values), the diagonal given twice."""
+    n = A.shape[0]
+    mask = mask.copy()
     mask |= np.eye(n, dtype=bool)
     mask &= (A != 0) | np.eye(n, dtype=bool)
     rows, cols = np.nonzero(np.tril(mask))
@@ -71,7 +78,44 @@ def _kkt(seed=0, states=3, dofs=7, controls=2, symmetric_core=True, delta_c=0.0,
     rows = np.concatenate([rows, diag])[order]
     cols = np.concatenate([cols, diag])[order]
     values = np.concatenate([values, np.diag(A) * (1 - share)])[order]
-    return A, (rows + 1).astype(np.int32), (cols + 1).astype(np.int32), values, n_x, glob
+    return (rows + 1).astype(np.int32), (cols + 1).astype(np.int32), values
+
+
+def _kkt_with_copies(seed=0, states=4, dofs=9, controls=3):
+    """The full-space shear layout: every state has its own copies m_k of the controls m (link rows m_k - m =
+    0), its equilibrium rows depend on the dofs and the copies, its output row on the dofs, and no state
+    variable meets m in the Hessian.  Returns what :func:`_kkt` does."""
+    rng = np.random.default_rng(seed)
+    size = dofs + 1 + controls  # dofs, output, copies
+    n_x = states * size + controls
+    n = n_x + states * size
+    A = np.zeros((n, n))
+    mask = np.zeros((n, n), bool)
+    glob = np.arange(states * size, n_x)
+    for k in range(states):
+        v = np.arange(k * size, (k + 1) * size)
+        c = n_x + v
+        K = sp.random(dofs, dofs, density=0.4, random_state=rng.integers(1 << 30)).toarray()
+        K = K + K.T + np.diag(4.0 + rng.random(dofs))
+        J = np.zeros((size, size))
+        J[:dofs, :dofs] = K
+        J[:dofs, dofs + 1:] = rng.standard_normal((dofs, controls))  # the residual against the copies
+        J[dofs, :dofs] = rng.standard_normal(dofs)
+        J[dofs, dofs] = -1.0
+        J[dofs + 1:, dofs + 1:] = np.eye(controls)  # links m_k - m
+        Jm = np.zeros((size, controls))
+        Jm[dofs + 1:] = -np.eye(controls)
+        H = sp.random(size, size, density=0.3, random_state=rng.integers(1 << 30)).toarray()
+        H[dofs] = H[:, dofs] = 0.0
+        H = H + H.T + np.diag(rng.random(size))
+        for rows, cols, block in ((c, v, J), (c, glob, Jm), (v, v, H)):
+            A[np.ix_(rows, cols)] = block
+            A[np.ix_(cols, rows)] = block.T
+            mask[np.ix_(rows, cols)] = block != 0
+            mask[np.ix_(cols, rows)] = (block != 0).T
+    A[np.ix_(glob, glob)] = 3.0 * np.eye(controls)
+    mask[np.ix_(glob, glob)] = np.eye(controls, dtype=bool)
+    return (A,) + _triplets(A, mask, n_x, rng) + (n_x, glob)
 
 
 def _system(A, irn, jcn, n_x, glob):
@@ -94,6 +138,33 @@ def test_block_solve_and_inertia_match_dense_linear_algebra(symmetric_core):
     x = system.solve(b, values)
     np.testing.assert_allclose(A @ x, b, atol=1e-10 * np.abs(b).max())
     np.testing.assert_allclose(x, np.linalg.solve(A, b), rtol=1e-8, atol=1e-10)
+
+
+def test_controls_coupled_through_parameter_copies_keep_no_state_sized_coupling_solution():
+    A, irn, jcn, a, n_x, glob = _kkt_with_copies()
+    owner, system = _system(A, irn, jcn, n_x, glob)
+    assert system.mode == "blocks" and owner.counts["blocks"] == 4
+    values = a.copy()
+    status, negative = system.factorize(values, irn, jcn)
+    assert status == _OK and negative == int((np.linalg.eigvalsh(A) < 0).sum())
+    for blk in system.blocks:  # the copies' links are rest rows: X z from the rest's Schur complement
+        assert blk.X is None and blk.Y.shape == (len(blk.con_nodes), len(glob))
+        assert len(blk.J.Wt.live) == 1  # J_CC^-T J_RC^T: only the output row meets the core
+    b = np.random.default_rng(6).standard_normal((A.shape[0], 2))
+    np.testing.assert_allclose(system.solve(b, values), np.linalg.solve(A, b), rtol=1e-8, atol=1e-10)
+
+
+def test_entries_are_grouped_by_block_from_runs_or_by_sorting():
+    from cardiac_nlp.nlp.block_kkt import _group_positions
+
+    rng = np.random.default_rng(3)
+    runs = np.repeat(np.array([2, 0, 1, 0, 2], np.int32), [4, 3, 5, 2, 1])  # few runs
+    scattered = rng.integers(0, 3, 2000).astype(np.int32)  # more runs than the run path takes
+    for code in (runs, scattered):
+        groups = _group_positions(code, 4)
+        assert len(groups) == 4
+        for k, group in enumerate(groups):
+            np.testing.assert_array_equal(group, np.flatnonzero(code == k))
 
 
 @pytest.mark.parametrize("symmetric_core", [True, False])

@@ -304,7 +304,7 @@ class _JacobianFactor:
         if not len(self.rr):
             return self.solve(g, values)
         JCR = self._dense(a, "CR")  # rebuilt from ``a`` where a solve needs it (not kept)
-        self.JRC = sp.csr_matrix(self._dense(a, "RC"))  # the force output's row: the rest are copy rows
+        self.JRC = _LiveRows(self._dense(a, "RC"))  # the force output's row: the rest are copy rows
         nr = len(self.rr)
         both = self._core(np.hstack([JCR, g[self.rc].reshape(len(self.rc), -1)]), values)
         del JCR
@@ -363,7 +363,7 @@ class _JacobianFactor:
         fc = f[self.cc]
         if self.Wt is None:
             nr = len(self.rr)
-            both = self._core(np.hstack([self.JRC.T.toarray(), fc.reshape(len(self.cc), -1)]), v, transpose=True)
+            both = self._core(np.hstack([self.JRC.dense().T, fc.reshape(len(self.cc), -1)]), v, transpose=True)
             self.Wt, u = _LiveColumns(both[:, :nr]), both[:, nr:].reshape(fc.shape)
         else:
             u = self._core(fc, v, transpose=True)
@@ -398,18 +398,15 @@ class _StateBlock:
         self.var_nodes, self.con_nodes = var_nodes, con_nodes
         nv = len(var_nodes)
         self.J = _JacobianFactor(*J, nv, patterns, shared)
-        # H_k by its upper triangle (IPOPT's), pattern arrays shared by the states of one layout; its values
-        # are put in only for a product (:meth:`_hessian_times`)
-        indptr, indices = _shared(H[0], shared), _shared(H[1], shared)
-        self.H = sp.csr_matrix((np.zeros(len(H[2])), indices, indptr), shape=(nv, nv))
+        # H_k whole (both triangles) from IPOPT's upper triangle: pattern arrays and the positions of every
+        # entry shared by the states of one layout; its values are put in only for a product (_hessian_times)
+        full, full_entry = _symmetric_pattern(H[0], H[1], nv)
+        self.H = sp.csr_matrix((np.zeros(full.nnz), _shared(full.indices, shared), _shared(full.indptr, shared)),
+                               shape=(nv, nv))
         self.H.data = _NO_VALUES
-        rows = np.repeat(np.arange(nv), np.diff(indptr))
-        self.H_diagonal = _shared(np.flatnonzero(rows == indices), shared)  # data positions of the diagonal
-        self.H_diagonal_rows = _shared(indices[self.H_diagonal], shared)
-        del rows
-        self.H_pos = _Positions(H[2], shared)
-        self.H_diagonal_pos = self.H_pos.subset(self.H_diagonal, shared)
-        self.Hm_entries, self.Jm_entries = _coupling(*Hm, (nv, n_global)), _coupling(*Jm, (len(con_nodes), n_global))
+        self.H_pos = _Positions(H[2][full_entry], shared)
+        del full, full_entry
+        self.Hm, self.Jm = _Coupling(*Hm, (nv, n_global)), _Coupling(*Jm, (len(con_nodes), n_global))
         self.n_global = n_global
         # B_k^{-1} C_k, variable and constraint halves; X is not kept when J_km lies on the rest rows (with
         # parameter copies: their links), as X z = J^{-1} (J_km z) then costs no core solve
@@ -417,34 +414,31 @@ class _StateBlock:
         self.schur = None  # C_k^T B_k^{-1} C_k
 
     def factorize(self, a: np.ndarray) -> bool:
-        self.Hm, self.Jm = _sparse_from(a, self.Hm_entries), _sparse_from(a, self.Jm_entries)
-        Jm = self.Jm.toarray()
+        self.Hm.read(a)
+        self.Jm.read(a)
+        Jm = self.Jm.dense()
         X = self.J.factorize(a, Jm)
         if X is None:
             return False
-        self.H_diagonal_values = np.zeros(len(self.var_nodes))
-        self.H_diagonal_values[self.H_diagonal_rows] = self.H_diagonal_pos.take(a)
         if self.n_global:
-            self.Y = self.J.solve_transpose(self.Hm.toarray() - self._hessian_times(X, a), self.J.values(a), a)
-            self.schur = self.Hm.T @ X + self.Jm.T @ self.Y
+            self.Y = self.J.solve_transpose(self.Hm.dense() - self._hessian_times(X, a), self.J.values(a), a)
+            self.schur = self.Hm.rmatmul(X) + self.Jm.rmatmul(self.Y)
             self.X = None if self.J.on_rest_rows(Jm) else X
         return True
 
     def coupling_solution(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(X z, Y z): B_k^{-1} C_k z."""
-        x = self.X @ z if self.X is not None else self.J.solve_rest(self.Jm @ z)
+        x = self.X @ z if self.X is not None else self.J.solve_rest(self.Jm.matmul(z))
         return x, self.Y @ z
 
     def _hessian_times(self, x: np.ndarray, a: np.ndarray) -> np.ndarray:
-        """H_k x from the upper triangle U: U x + U^T x - diag(U) x."""
-        H, d = self.H, self.H_diagonal_values
+        """H_k x."""
+        H = self.H
         H.data = self.H_pos.take(a)
         try:
-            out = H @ x + H.T @ x
+            return H @ x
         finally:
             H.data = _NO_VALUES
-        out -= d[:, None] * x if x.ndim == 2 else d * x
-        return out
 
     def substitute(self, f: np.ndarray, g: np.ndarray, a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """B_k^{-1} (f, g) with d_c = 0: J x = g, J^T y = f - H x."""
@@ -690,7 +684,7 @@ class _System:
             x, y = blk.substitute(b[blk.var_nodes], b[blk.con_nodes], a)
             parts.append((x, y))
             if g:
-                rhs_g -= blk.Hm.T @ x + blk.Jm.T @ y
+                rhs_g -= blk.Hm.rmatmul(x) + blk.Jm.rmatmul(y)
         w, V = self.schur
         z = V @ ((V.T @ rhs_g) / w[:, None]) if g else rhs_g
         out[self.global_nodes] = z
@@ -787,7 +781,7 @@ class _Positions:
     MAX_RUNS = 64
 
     def __init__(self, pos: np.ndarray, shared: dict):
-        ordered = np.sort(pos)
+        ordered = np.unique(pos)  # a position may serve several entries (both triangles of H_k)
         starts = ordered[np.concatenate([[0], np.flatnonzero(np.diff(ordered) != 1) + 1])] if len(pos) else \
             np.zeros(1, np.int64)
         if len(starts) > self.MAX_RUNS:
@@ -824,14 +818,73 @@ def _scatter_dense(a: np.ndarray, flat: np.ndarray, pos: "_Positions", shape: tu
 _NO_VALUES = np.zeros(0)
 
 
-def _coupling(flat: np.ndarray, pos: np.ndarray, shape: tuple[int, int]) -> tuple:
-    """(rows, cols, positions in a, shape) of a coupling block's entries at row-major ``flat`` indices."""
-    return (flat // shape[1]).astype(np.int32), (flat % shape[1]).astype(np.int32), pos, shape
+def _symmetric_pattern(indptr: np.ndarray, indices: np.ndarray, n: int) -> tuple[sp.csr_matrix, np.ndarray]:
+    """The CSR pattern of the symmetric matrix whose upper triangle has the CSR pattern (indptr, indices),
+    and for each of its entries the upper-triangle entry that holds its value."""
+    rows = np.repeat(np.arange(n, dtype=np.int32), np.diff(indptr))
+    entry = np.arange(len(indices), dtype=np.int32)
+    lower = rows != indices
+    full = sp.csr_matrix((np.concatenate([entry, entry[lower]]).astype(np.float64) + 1.0,
+                          (np.concatenate([rows, indices[lower]]), np.concatenate([indices, rows[lower]]))),
+                         shape=(n, n))
+    full.sort_indices()
+    return full, (full.data - 1.0).astype(np.int32)
 
 
-def _sparse_from(a: np.ndarray, entries: tuple) -> sp.csr_matrix:
-    rows, cols, pos, shape = entries
-    return sp.csr_matrix((a[pos], (rows, cols)), shape=shape)
+class _Coupling:
+    """A state's coupling block (H_km or J_km: its variables or constraints against the controls) by its
+    entries: rows, columns and positions in IPOPT's values, the values of the last factorisation (with
+    parameter copies: no entry in H_km, J_km the copies' -1)."""
+
+    __slots__ = ("rows", "cols", "pos", "shape", "values")
+
+    def __init__(self, flat: np.ndarray, pos: np.ndarray, shape: tuple[int, int]):
+        self.rows, self.cols = (flat // shape[1]).astype(np.int32), (flat % shape[1]).astype(np.int32)
+        self.pos, self.shape = pos, shape
+        self.values = np.zeros(0)
+
+    def read(self, a: np.ndarray) -> None:
+        self.values = a[self.pos]
+
+    def dense(self) -> np.ndarray:
+        out = np.zeros(self.shape)
+        out[self.rows, self.cols] = self.values
+        return out
+
+    def matmul(self, z: np.ndarray) -> np.ndarray:
+        """M z for z by control (a vector or columns)."""
+        out = np.zeros((self.shape[0],) + z.shape[1:])
+        if len(self.rows):
+            np.add.at(out, self.rows, self.values.reshape((-1,) + (1,) * (z.ndim - 1)) * z[self.cols])
+        return out
+
+    def rmatmul(self, x: np.ndarray) -> np.ndarray:
+        """M^T x for x by row (a vector or columns)."""
+        out = np.zeros((self.shape[1],) + x.shape[1:])
+        if len(self.rows):
+            np.add.at(out, self.cols, self.values.reshape((-1,) + (1,) * (x.ndim - 1)) * x[self.rows])
+        return out
+
+
+class _LiveRows:
+    """A dense matrix kept by its nonzero rows: J_RC, of which only the force output's row meets the core."""
+
+    __slots__ = ("shape", "live", "rows")
+
+    def __init__(self, M: np.ndarray):
+        self.shape = M.shape
+        self.live = np.flatnonzero(np.any(M != 0.0, axis=1))
+        self.rows = np.ascontiguousarray(M[self.live])
+
+    def __matmul__(self, x: np.ndarray) -> np.ndarray:
+        out = np.zeros((self.shape[0],) + x.shape[1:])
+        out[self.live] = self.rows @ x
+        return out
+
+    def dense(self) -> np.ndarray:
+        out = np.zeros(self.shape)
+        out[self.live] = self.rows
+        return out
 
 
 def _check_distinct(flat: np.ndarray) -> None:
