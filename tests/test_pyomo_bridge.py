@@ -463,3 +463,38 @@ def test_maximise_bound_multiplier_signs():
     assert model.ipopt_zU_out[model.x] == pytest.approx(2.0, rel=1e-6)
     assert model.dual[model.budget] == pytest.approx(1.0, rel=1e-6)
     assert_stationary(result)
+
+
+def test_hessian_parts_in_their_own_order_when_distinct_and_summed_when_they_share_places():
+    def model(shared: bool):
+        m = pyo.ConcreteModel()
+        m.x = pyo.Var(range(3), initialize=0.5)
+        m.c1 = pyo.Constraint(expr=m.x[0] * m.x[1] == 1)
+        if shared:  # the same places as c1 and the objective: the parts' entries are summed
+            m.c2 = pyo.Constraint(expr=m.x[0] * m.x[1] + m.x[1] ** 2 == 2)
+            m.obj = pyo.Objective(expr=m.x[0] ** 2 + m.x[2])
+        else:
+            m.obj = pyo.Objective(expr=(m.x[2] - 1) ** 2 + m.x[0])
+        return m
+
+    x, obj_factor = np.array([0.3, -0.7, 1.1]), 0.6
+    for shared, lam in ((False, np.array([1.7])), (True, np.array([1.7, -0.4]))):
+        nlp = PyomoNLP(model(shared))
+        where = {id(v): i for i, v in enumerate(nlp.pyomo_variables)}
+        columns = [where[id(v)] for v in nlp.model.x.values()]
+        expected = np.zeros((3, 3))
+        if shared:
+            expected[0, 0] = 2 * obj_factor
+            expected[0, 1] = expected[1, 0] = lam[0] + lam[1]
+            expected[1, 1] = 2 * lam[1]
+        else:
+            expected[2, 2] = 2 * obj_factor
+            expected[0, 1] = expected[1, 0] = lam[0]
+        x_nlp = np.empty(3)
+        x_nlp[columns] = x
+        H = dense_hessian(nlp, x_nlp, lam, obj_factor)[np.ix_(columns, columns)]
+        np.testing.assert_allclose(H, expected, rtol=1e-14, atol=1e-14)
+        layout = nlp._hessian_structure_maps()
+        assert all(isinstance(where, slice) for where in layout[1:]) == (not shared)
+        rows, cols = nlp.hessian_structure()
+        assert rows.size == layout[0] and (len(set(zip(rows.tolist(), cols.tolist()))) == rows.size)

@@ -20,8 +20,10 @@ The work per factorisation is K sparse factorisations of state size (what a redu
 factorises) instead of one factorisation of the whole indefinite system, whose fill couples each state's
 two halves; memory is the K state-sized factors.  States with one Jacobian pattern share its analysis
 (:class:`_JacobianPattern`: one PARDISO handle, a numeric factor slot per state); states that lie in the
-matrix alike (one mode's shear levels) share their index arrays, as positions relative to each state's first
-entry; a later solve of the same NLP reuses the whole analysis.
+matrix alike (one mode's shear levels) share their index arrays, their positions in IPOPT's values as
+offsets in the runs of consecutive positions the state's entries lie in (:class:`_Positions`); a later solve
+of the same NLP reuses the whole analysis.  Nothing of the matrix is copied: the blocks read IPOPT's values
+array, which holds the system from its factorisation to its last solve, where they use them.
 
 The blocks are found from the matrix: removing the control rows and columns, the connected components of
 the rest are the states.  Components that are not square (as many variables as constraints) join the
@@ -264,8 +266,8 @@ class _JacobianFactor:
         pattern = self.pattern = _JacobianPattern.shared(indptr, indices, size, patterns)
         pattern.users += 1
         self.rc, self.cc, self.rr, self.cr = pattern.rc, pattern.cc, pattern.rr, pattern.cr
-        # positions in IPOPT's values of the core, and of its mirror entries where its pattern is symmetric
-        # (relative to ``base``: shared by the states of one layout); of the dense parts
+        # positions in IPOPT's values of the core, of its mirror entries and upper triangle where its pattern is
+        # symmetric, and of the dense parts (offsets shared by the states of one layout)
         self.core_a = _Positions(pos[pattern.core_entries], shared)
         self.symmetric = pattern.symmetric
         if self.symmetric:
@@ -467,27 +469,19 @@ class _System:
         except _Unstructured as why:
             self.mode = "general"
             self.why = str(why)
-            self._general_pattern(*self._entries(irn, jcn, diagonal_only=False))
+            self._general_pattern(*self._entries(irn, jcn))
         owner.counts.update(self.structure)
 
-    def _entries(self, irn: np.ndarray, jcn: np.ndarray, diagonal_only: bool = True):
-        """(rows, columns, positions) of the upper triangle's distinct entries, by position; duplicates are
-        summed into the first entry of their place before every factorisation (``fold``).
-
-        IPOPT repeats the diagonal (the Hessian's entry, then the barrier and regularisation terms); with
-        ``diagonal_only`` only diagonal entries are grouped, and the analysis checks that the off-diagonal
-        ones are distinct (:class:`_Unstructured` otherwise, for the whole-matrix path, which groups all)."""
+    def _entries(self, irn: np.ndarray, jcn: np.ndarray):
+        """(rows, columns, positions) of the upper triangle's distinct entries, by position, for the
+        whole-matrix path: every repeated place (IPOPT repeats the diagonal: the Hessian's entry, then the
+        barrier and regularisation terms) is summed into its first entry before every factorisation
+        (``fold``)."""
         rows = (jcn - 1).astype(np.int32)  # the transposed lower triangle: row <= column
         cols = (irn - 1).astype(np.int32)
-        if diagonal_only:
-            candidates = np.flatnonzero(rows == cols)
-            key = rows[candidates].astype(np.int64)
-        else:
-            candidates = np.arange(len(rows))
-            key = rows.astype(np.int64) * self.n + cols
-        by_key = np.argsort(key, kind="stable")
-        order, key = candidates[by_key], key[by_key]
-        del by_key
+        key = rows.astype(np.int64) * self.n + cols
+        order = np.argsort(key, kind="stable")
+        key = key[order]
         first = np.empty(len(order), bool)
         first[:1] = True
         np.not_equal(key[1:], key[:-1], out=first[1:])
@@ -660,7 +654,7 @@ class _System:
             return _OK, self.n_negative_blocks + int((w < 0).sum())
         self.counts["general_factorizations"] += 1
         if self.general is None and self.mode == "blocks":  # a regularised constraint block: whole from here on
-            self._general_pattern(*self._entries(irn, jcn, diagonal_only=False))
+            self._general_pattern(*self._entries(irn, jcn))
         values = a[self.general_pos]
         if self.general is None:
             # symmetric indefinite: Bunch-Kaufman pivots with scaling and weighted matching (saddle points)
