@@ -402,12 +402,10 @@ class _StateBlock:
         self.J = _JacobianFactor(*J, nv, patterns, shared)
         # H_k whole (both triangles) from IPOPT's upper triangle: pattern arrays and the positions of every
         # entry shared by the states of one layout; its values are put in only for a product (_hessian_times)
-        full, full_entry = _symmetric_pattern(H[0], H[1], nv)
-        self.H = sp.csr_matrix((np.zeros(full.nnz), _shared(full.indices, shared), _shared(full.indptr, shared)),
-                               shape=(nv, nv))
+        indptr, indices, full_entry = _whole_symmetric_pattern(H[0], H[1], nv, shared)
+        self.H = sp.csr_matrix((np.zeros(len(indices)), indices, indptr), shape=(nv, nv))
         self.H.data = _NO_VALUES
-        self.H_pos = _Positions(H[2][full_entry], shared)
-        del full, full_entry
+        self.H_pos = _Positions(H[2], shared).subset(full_entry, shared)
         self.Hm, self.Jm = _Coupling(*Hm, (nv, n_global)), _Coupling(*Jm, (len(con_nodes), n_global))
         self.n_global = n_global
         # B_k^{-1} C_k, variable and constraint halves; X is not kept when J_km lies on the rest rows (with
@@ -812,17 +810,22 @@ def _scatter_dense(a: np.ndarray, flat: np.ndarray, pos: "_Positions", shape: tu
 _NO_VALUES = np.zeros(0)
 
 
-def _symmetric_pattern(indptr: np.ndarray, indices: np.ndarray, n: int) -> tuple[sp.csr_matrix, np.ndarray]:
-    """The CSR pattern of the symmetric matrix whose upper triangle has the CSR pattern (indptr, indices),
-    and for each of its entries the upper-triangle entry that holds its value."""
-    rows = np.repeat(np.arange(n, dtype=np.int32), np.diff(indptr))
-    entry = np.arange(len(indices), dtype=np.int32)
-    lower = rows != indices
-    full = sp.csr_matrix((np.concatenate([entry, entry[lower]]).astype(np.float64) + 1.0,
-                          (np.concatenate([rows, indices[lower]]), np.concatenate([indices, rows[lower]]))),
-                         shape=(n, n))
-    full.sort_indices()
-    return full, (full.data - 1.0).astype(np.int32)
+def _whole_symmetric_pattern(indptr: np.ndarray, indices: np.ndarray, n: int, shared: dict):
+    """(indptr, indices, entry) of the CSR pattern of the symmetric matrix whose upper triangle has the CSR
+    pattern (indptr, indices), ``entry`` the upper-triangle entry that holds each entry's value; computed once
+    per pattern (``shared``)."""
+    key = ("symmetric", n, _digest(indptr, indices))
+    if key not in shared:
+        rows = np.repeat(np.arange(n, dtype=np.int32), np.diff(indptr))
+        entry = np.arange(len(indices), dtype=np.int32)
+        lower = rows != indices
+        full = sp.csr_matrix((np.concatenate([entry, entry[lower]]).astype(np.float64) + 1.0,
+                              (np.concatenate([rows, indices[lower]]), np.concatenate([indices, rows[lower]]))),
+                             shape=(n, n))
+        full.sort_indices()
+        shared[key] = (full.indptr.astype(np.int32), full.indices.astype(np.int32),
+                       (full.data - 1.0).astype(np.int32))
+    return shared[key]
 
 
 class _Coupling:
