@@ -773,7 +773,9 @@ class _Positions:
     MAX_RUNS = 64
 
     def __init__(self, pos: np.ndarray, shared: dict):
-        ordered = np.unique(pos)  # a position may serve several entries (both triangles of H_k)
+        ordered = np.sort(pos)
+        ordered = ordered[np.diff(ordered, prepend=-1) != 0]  # one position may serve several entries (H_k's
+        # two triangles); a sort, not np.unique, whose hashing is 20x slower on these arrays
         starts = ordered[np.concatenate([[0], np.flatnonzero(np.diff(ordered) != 1) + 1])] if len(pos) else \
             np.zeros(1, np.int64)
         if len(starts) > self.MAX_RUNS:
