@@ -477,18 +477,7 @@ class _System:
         (``fold``)."""
         rows = (jcn - 1).astype(np.int32)  # the transposed lower triangle: row <= column
         cols = (irn - 1).astype(np.int32)
-        key = rows.astype(np.int64) * self.n + cols
-        order = np.argsort(key, kind="stable")
-        key = key[order]
-        first = np.empty(len(order), bool)
-        first[:1] = True
-        np.not_equal(key[1:], key[:-1], out=first[1:])
-        del key
-        group = np.cumsum(first) - 1
-        primary = order[first]
-        extra = order[~first]
-        self.fold = (primary[group[~first]].astype(np.int32), extra.astype(np.int32)) if len(extra) else None
-        del group, order, primary
+        self.fold, extra = _repeated_places(np.arange(len(rows)), rows.astype(np.int64) * self.n + cols)
         keep = np.ones(len(rows), bool)
         keep[extra] = False
         pos = np.flatnonzero(keep).astype(np.int32)
@@ -694,22 +683,28 @@ class _System:
 _CHUNK = 1 << 20
 
 
-def _diagonal_duplicates(irn: np.ndarray, jcn: np.ndarray):
-    """(fold, extra): the diagonal places IPOPT gives more than once (the Hessian's entry, then the barrier
-    and regularisation terms) as (first entry of the place, further entry) int32 pairs, None if there are
-    none; and the further entries' positions."""
-    diagonal = np.flatnonzero(irn == jcn)
-    node = irn[diagonal]
-    by_node = np.argsort(node, kind="stable")
-    order, node = diagonal[by_node], node[by_node]
+def _repeated_places(candidates: np.ndarray, key: np.ndarray):
+    """(fold, extra) of the entries ``candidates`` whose places ``key`` repeat: (first entry of the place,
+    further entry) int32 pairs, None if no place repeats; and the further entries' positions."""
+    by_key = np.argsort(key, kind="stable")
+    order, key = candidates[by_key], key[by_key]
+    del by_key
     first = np.empty(len(order), bool)
     first[:1] = True
-    np.not_equal(node[1:], node[:-1], out=first[1:])
+    np.not_equal(key[1:], key[:-1], out=first[1:])
+    del key
     group = np.cumsum(first) - 1
     primary, extra = order[first], order[~first]
     if not len(extra):
         return None, extra
     return (primary[group[~first]].astype(np.int32), extra.astype(np.int32)), extra
+
+
+def _diagonal_duplicates(irn: np.ndarray, jcn: np.ndarray):
+    """:func:`_repeated_places` of the diagonal, which IPOPT gives more than once (the Hessian's entry, then
+    the barrier and regularisation terms)."""
+    diagonal = np.flatnonzero(irn == jcn)
+    return _repeated_places(diagonal, irn[diagonal])
 
 
 def _group_positions(code: np.ndarray, n_codes: int) -> list[np.ndarray]:
@@ -718,9 +713,7 @@ def _group_positions(code: np.ndarray, n_codes: int) -> list[np.ndarray]:
     when there are few, else by one stable sort."""
     change = np.flatnonzero(code[1:] != code[:-1]) + 1
     if len(change) > 64 * n_codes:
-        order = np.argsort(code, kind="stable").astype(np.int32)
-        cuts = np.searchsorted(code[order], np.arange(1, n_codes))
-        return np.split(order, cuts)
+        return [group for (group,) in _split_by(code, n_codes, np.arange(len(code), dtype=np.int32))]
     run_starts = np.concatenate([[0], change])
     run_ends = np.concatenate([change, [len(code)]])
     run_code = code[run_starts] if len(code) else np.zeros(0, np.int32)
