@@ -147,7 +147,6 @@ class MKLPardiso:
         self._alive = False
         # the analysis reads the values too (weighted matching and scaling of the non-symmetric case)
         self._data = self._values(data)
-        self._slots: dict[int, np.ndarray] = {}  # the matrix of each factor slot (> 1), for phase 33
         z = np.zeros(1, dtype=self.dtype)
         self._call(11, self._data, z, z, 1)
         self._alive = True
@@ -186,31 +185,30 @@ class MKLPardiso:
 
     def factorize(self, data: np.ndarray, slot: int = 1, keep: bool = True) -> int:
         """Numeric factorisation of ``data`` into factor ``slot`` (1 ... ``factors``).  PARDISO reads the
-        matrix again in :meth:`solve` (for its iterative refinement): it is kept for that unless ``keep`` is
-        False, when every :meth:`solve` of the slot passes it instead."""
+        matrix again in :meth:`solve` (for its iterative refinement): slot 1's is kept for that unless
+        ``keep`` is False; the other slots' are not, and every :meth:`solve` of them passes it."""
         data = self._values(data)
         z = np.zeros(1, dtype=self.dtype)
         self._call(22, data, z, z, 1, slot)
         if self.mtype == -2 and self.iparm[20] == 0 and self.iparm[13] > 0 and self.factors == 1:
             self.iparm[20] = 1  # a perturbed 1x1 pivot: Bunch-Kaufman from here on
             self._call(12, data, z, z, 1)
-        if keep:
-            if slot == 1:
-                self._data = data  # PARDISO's iterative refinement reads the matrix during phase 33
-            else:
-                self._slots[slot] = data
+        if keep and slot == 1:
+            self._data = data  # PARDISO's iterative refinement reads the matrix during phase 33
         self.generation += 1
         return self.generation
 
     def solve(self, b: np.ndarray, transpose: bool = False, slot: int = 1, data: np.ndarray | None = None) -> np.ndarray:
-        """The solution with factor ``slot`` of the matrix ``data`` (the one kept by :meth:`factorize` if
-        None)."""
+        """The solution with factor ``slot`` of the matrix ``data`` (slot 1: the one kept by :meth:`factorize`
+        if None)."""
         b = np.asarray(b, dtype=float)
         nrhs = 1 if b.ndim == 1 else b.shape[1]
         bf = np.asfortranarray(b, dtype=self.dtype)
         x = np.zeros_like(bf, order="F")
         if data is None:
-            data = self._data if slot == 1 else self._slots[slot]
+            if slot != 1:
+                raise ValueError(f"the matrix of factor slot {slot} is not kept: pass it as data")
+            data = self._data
         else:
             data = np.ascontiguousarray(data, dtype=self.dtype)
         self.iparm[11] = 2 if transpose else 0
