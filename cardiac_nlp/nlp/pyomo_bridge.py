@@ -205,11 +205,7 @@ class PyomoNLP:
             _place(out, objective_at, self._objective_rows.hessian_entries(x, weight))
         if curvature and self.greybox.n_rows:
             for at, values in self.greybox.hessian_parts(x, lam[m_alg:]):
-                if isinstance(greybox_at, slice):
-                    start = greybox_at.start + at
-                    out[start:start + len(values)] += values
-                else:
-                    scatter_into(out, greybox_at[at:at + len(values)], values)
+                _place(out, _part(greybox_at, at, len(values)), values)
         return out
 
     def objective_hessian_structure(self) -> tuple[np.ndarray, np.ndarray]:
@@ -298,20 +294,25 @@ class PyomoNLP:
             del parts
             unique_keys, position = np.unique(keys, return_inverse=True)
             del keys
+            ends = np.cumsum(sizes).tolist()
             if unique_keys.size == position.size:
-                ends = np.cumsum(sizes)
-                self._hessian_maps = (int(position.size),) + tuple(slice(int(e - s), int(e))
-                                                                  for s, e in zip(sizes, ends))
+                self._hessian_maps = (int(position.size),) + tuple(slice(e - s, e) for s, e in zip(sizes, ends))
                 return self._hessian_maps
             position = compact_index(position, unique_keys.size)
             self._hessian_places = (compact_index(unique_keys // n, n), compact_index(unique_keys % n, n))
-            ends = np.cumsum(sizes)
             self._hessian_maps = (int(unique_keys.size),) + tuple(position[e - s:e] for s, e in zip(sizes, ends))
         return self._hessian_maps
 
 
 def _size(where) -> int:
     return where.stop - where.start if isinstance(where, slice) else where.size
+
+
+def _part(where, at: int, size: int):
+    """The places of entries ``at`` .. ``at + size`` of a part placed at ``where`` (slice or index array)."""
+    if isinstance(where, slice):
+        return slice(where.start + at, where.start + at + size)
+    return where[at:at + size]
 
 
 def _place(out: np.ndarray, where, values: np.ndarray) -> None:
