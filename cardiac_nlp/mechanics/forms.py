@@ -15,10 +15,15 @@ from ..fem import native
 
 
 def residual_u(dN, dx, P):
-    """(nc, 30) displacement rows."""
+    """(nc, 30) displacement rows; P may hold the points of K states on the same mesh (K nc cells, state
+    after state): then (K nc, 30), without repeating dN and dx per state."""
     nc, nq = dx.shape
-    Pw = P.reshape(nc, nq, 3, 3) * dx[:, :, None, None]
-    return np.einsum("cqaj,cqij->cai", dN, Pw, optimize=True).reshape(nc, 30)
+    K = P.size // (nc * nq * 9)
+    if K == 1:
+        Pw = P.reshape(nc, nq, 3, 3) * dx[:, :, None, None]
+        return np.einsum("cqaj,cqij->cai", dN, Pw, optimize=True).reshape(nc, 30)
+    Pw = P.reshape(K, nc, nq, 3, 3) * dx[None, :, :, None, None]
+    return np.einsum("cqaj,kcqij->kcai", dN, Pw, optimize=True).reshape(K * nc, 30)
 
 
 def residual_p(dx, N1, Jm1):

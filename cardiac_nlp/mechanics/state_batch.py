@@ -387,10 +387,8 @@ class StateBatch:
         P, Jm1, _ = self.problem.kernels.stress(*points)
         self.stats["kernel_points"] += points[0].shape[0]
         del points
-        Pw = P.reshape(K, nc, self.nq, 3, 3) * self.problem.cq.dx[None, :, :, None, None]
-        del P
-        Re_u = np.einsum("cqaj,kcqij->kcai", self.problem.cq.dN, Pw, optimize=True).reshape(K * nc, 30)
-        Re = np.hstack([Re_u, forms.residual_p(self._dx, self._N1, Jm1)])
+        cq = self.problem.cq
+        Re = np.hstack([forms.residual_u(cq.dN, cq.dx, P), forms.residual_p(self._dx, self._N1, Jm1)])
         R = np.stack([np.bincount(self._cd.ravel(), Re[k * nc:(k + 1) * nc].ravel(), n_dofs) for k in range(K)])
         Wm = c["W"]
         u = Wm[:, :self.n_u].reshape(K, -1, 3)
